@@ -26,3 +26,13 @@ __all__ = [
     "sample_plane",
     "save_volume",
 ]
+
+
+def _register() -> None:
+    import gymnasium
+
+    if "SonoMJ/ProbeNav-v0" not in gymnasium.registry:
+        gymnasium.register(id="SonoMJ/ProbeNav-v0", entry_point="sono_mj.env:ProbeNavEnv")
+
+
+_register()
