@@ -116,6 +116,18 @@ def pixel_positions(pose: ProbePose, probe: ProbeGeometry) -> np.ndarray:
     return pose.position + yz[..., :1] * pose.y_axis + yz[..., 1:] * pose.z_axis
 
 
+_FLAT_CACHE: dict[ProbeGeometry, np.ndarray] = {}
+
+
+def _flat_plane_points(probe: ProbeGeometry) -> np.ndarray:
+    """``(2, h*w)`` in-plane coordinates, cached per geometry (they never change)."""
+    flat = _FLAT_CACHE.get(probe)
+    if flat is None:
+        flat = np.ascontiguousarray(probe.plane_points.reshape(-1, 2).T)
+        _FLAT_CACHE[probe] = flat
+    return flat
+
+
 def sample_plane(volume: Volume, pose: ProbePose, probe: ProbeGeometry | None = None) -> np.ndarray:
     """The ultrasound image ``(h, w)`` float32 seen by ``probe`` at ``pose``.
 
@@ -123,8 +135,9 @@ def sample_plane(volume: Volume, pose: ProbePose, probe: ProbeGeometry | None = 
     call, no Python loop over pixels.
     """
     probe = probe or LinearProbe()
-    idx = volume.index_from_world(pixel_positions(pose, probe))
-    coords = np.moveaxis(idx, -1, 0).reshape(3, -1)
+    # index = (p + y * y_P + z * z_P - origin) / spacing, as one (3, 2) @ (2, N) product.
+    axes = np.stack([pose.y_axis, pose.z_axis], axis=1) / volume.spacing[:, None]
+    coords = axes @ _flat_plane_points(probe) + ((pose.position - volume.origin) / volume.spacing)[:, None]
     values = ndimage.map_coordinates(volume.data, coords, order=1, mode="constant", cval=0.0, output=np.float32, prefilter=False)
     return values.reshape(probe.shape)
 

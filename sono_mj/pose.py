@@ -15,6 +15,7 @@ Pose errors follow the paper: ``d = ||p - p_g||`` and ``theta = 2 arccos |<q, q_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -39,7 +40,7 @@ class ProbePose:
             raise PoseError(f"probe position must be 3 finite numbers, got {self.position!r}")
         if r.shape != (3, 3) or not np.all(np.isfinite(r)):
             raise PoseError(f"probe rotation must be a finite 3x3 matrix, got shape {r.shape}")
-        if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+        if np.abs(r.T @ r - np.eye(3)).max() > 1e-6 or np.linalg.det(r) < 0:
             raise PoseError("probe rotation is not a proper rotation matrix (R^T R != I or det < 0)")
         object.__setattr__(self, "position", p)
         object.__setattr__(self, "rotation", r)
@@ -78,11 +79,10 @@ class ProbePose:
         m[:3, 3] = self.position
         return m
 
-    @property
+    @cached_property
     def quaternion(self) -> np.ndarray:
         """Scalar-first unit quaternion (w, x, y, z) with w >= 0."""
-        q = Rotation.from_matrix(self.rotation).as_quat(scalar_first=True)
-        return q if q[0] >= 0 else -q
+        return matrix_to_quaternion(self.rotation)
 
     def quaternion_xyzw(self) -> np.ndarray:
         """The quaternion in the paper's (x, y, z, w) order."""
@@ -141,6 +141,28 @@ def rotation_about(axis: str, angle: float) -> np.ndarray:
     raise PoseError(f"rotation axis must be 'x', 'y' or 'z', got {axis!r}")
 
 
+def matrix_to_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method:
+    the largest of the four squared components is taken from the diagonal, the others
+    from off-diagonal sums, which keeps every branch well conditioned)."""
+    m = rotation
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = np.array([0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s])
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = np.array([(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s])
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = np.array([(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = np.array([(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
 def position_error(a: ProbePose, b: ProbePose) -> float:
     """``d = ||p_a - p_b||`` in metres."""
     return float(np.linalg.norm(a.position - b.position))
@@ -149,11 +171,11 @@ def position_error(a: ProbePose, b: ProbePose) -> float:
 def orientation_error(a: ProbePose, b: ProbePose) -> float:
     """``theta = 2 arccos |<q_a, q_b>|`` in radians: the smallest rotation from a to b.
 
-    Evaluated as the angle of ``R_a^T R_b`` (numerically stable near zero), which equals
-    the quaternion formula exactly.
+    Evaluated as ``2 atan2(|v|, |w|)`` of the relative quaternion ``(w, v)`` of
+    ``R_a^T R_b``, which equals the paper's formula and stays accurate near zero.
     """
-    rel = a.rotation.T @ b.rotation
-    return float(np.linalg.norm(Rotation.from_matrix(rel).as_rotvec()))
+    q = matrix_to_quaternion(a.rotation.T @ b.rotation)
+    return float(2.0 * np.arctan2(np.linalg.norm(q[1:]), abs(q[0])))
 
 
 def pose_errors(a: ProbePose, b: ProbePose) -> tuple[float, float]:

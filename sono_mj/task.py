@@ -153,12 +153,15 @@ def count_close_pairs(poses: list[ProbePose], threshold: float) -> int:
     """Number of pairs (i < j) of poses whose (p in mm, q) distance is below ``threshold``."""
     if len(poses) < 2:
         return 0
-    v = np.stack([_pose_vector(p) for p in poses])
+    return _count_close_vectors(np.stack([_pose_vector(p) for p in poses]), threshold)
+
+
+def _count_close_vectors(v: np.ndarray, threshold: float) -> int:
     dp = np.sum((v[:, None, :3] - v[None, :, :3]) ** 2, axis=-1)
     qa, qb = v[:, None, 3:], v[None, :, 3:]
     dq = np.minimum(np.sum((qa - qb) ** 2, axis=-1), np.sum((qa + qb) ** 2, axis=-1))
     dist = np.sqrt(dp + dq)
-    iu = np.triu_indices(len(poses), k=1)
+    iu = np.triu_indices(len(v), k=1)
     return int(np.sum(dist[iu] < threshold))
 
 
@@ -196,7 +199,7 @@ class NavigationTask:
         self.steps = 0
         self.commanded: ProbePose | None = None
         self.achieved: ProbePose | None = None
-        self._buffer: list[ProbePose] = []
+        self._buffer: list[np.ndarray] = []  # pose vectors (p in mm, q) of commanded poses
 
     # -- step sizes -------------------------------------------------------------------
     @property
@@ -227,7 +230,7 @@ class NavigationTask:
         self.steps = 0
         self.commanded = commanded
         self.achieved = achieved
-        self._buffer = [commanded]
+        self._buffer = [_pose_vector(commanded)]
 
     def propose(self, action: int) -> Proposal:
         """The commanded pose of ``action`` from the current commanded pose (no state change)."""
@@ -298,13 +301,13 @@ class NavigationTask:
             event = "move" if move_ok else "robot_failure"
             reward = delta_d + delta_theta + delta_c
 
-        self._buffer.append(self.commanded)  # type: ignore[arg-type]
+        self._buffer.append(_pose_vector(self.commanded))  # type: ignore[arg-type]
         self._buffer = self._buffer[-cfg.buffer_size :]
         step_reduced = False
-        if count_close_pairs(self._buffer, cfg.convergence_threshold) >= cfg.convergence_pairs:
+        if _count_close_vectors(np.stack(self._buffer), cfg.convergence_threshold) >= cfg.convergence_pairs:
             self.level -= 1
             step_reduced = True
-            self._buffer = [self.commanded]  # type: ignore[list-item]
+            self._buffer = [self._buffer[-1]]
             if self.level <= 0:
                 terminated = True
                 if event in ("move", "robot_failure"):
