@@ -21,10 +21,17 @@ raw per-column maximum is made robust in four documented steps:
    voxel staircase so the normal is well defined.
 
 Heights are then queried anywhere with bilinear interpolation.
+
+Orientation check: ultrasound attenuates with depth, so the tissue just under the skin
+is brighter than the far end of each beam. If the 10 mm of data under the surface found
+are darker on average than the 10 mm at the other end of the columns, the volume is
+probably upside down (the "surface" is the far field) and a
+:class:`SurfaceOrientationWarning` names the file and suggests the ``up`` to use.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +39,10 @@ from scipy import ndimage
 
 from sono_mj.exceptions import VolumeError
 from sono_mj.volume import Volume
+
+
+class SurfaceOrientationWarning(UserWarning):
+    """The extracted surface looks like the far end of the beams (wrong ``up`` axis?)."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +135,18 @@ def raw_surface(volume: Volume) -> np.ndarray:
     return np.where(nonzero.any(axis=2), top, -1)
 
 
+def near_far_brightness(volume: Volume, slab_mm: float = 10.0) -> tuple[float, float]:
+    """Mean gray of the ``slab_mm`` of data under the surface and at the far end of the columns."""
+    nonzero = volume.data != 0
+    top = raw_surface(volume)
+    bottom = np.argmax(nonzero, axis=2)
+    n = max(1, int(round(slab_mm * 1e-3 / volume.spacing[2])))
+    k = np.arange(volume.shape[2])[None, None, :]
+    near = (k <= top[..., None]) & (k > (top - n)[..., None]) & nonzero
+    far = (k >= bottom[..., None]) & (k < (bottom + n)[..., None]) & nonzero
+    return float(volume.data[near].mean()), float(volume.data[far].mean())
+
+
 def _normalized_convolution(values: np.ndarray, weights: np.ndarray, sigma: tuple[float, float]) -> np.ndarray:
     num = ndimage.gaussian_filter(values * weights, sigma, mode="nearest")
     den = ndimage.gaussian_filter(weights.astype(float), sigma, mode="nearest")
@@ -137,6 +160,7 @@ def extract_surface(
     median_mm: float = 5.0,
     outlier_mm: float = 3.0,
     closing_mm: float = 4.0,
+    check_orientation: bool = True,
 ) -> SurfaceMap:
     """Extract the skin surface of ``volume`` (see the module docstring for the steps).
 
@@ -145,6 +169,7 @@ def extract_surface(
         median_mm: width of the median window of the outlier test.
         outlier_mm: a raw height this far below the local median is a hole.
         closing_mm: morphological closing radius of the footprint.
+        check_orientation: warn if the volume looks upside down (module docstring).
 
     Raises:
         VolumeError: if no column has data or the surface is implausible (see below).
@@ -156,6 +181,17 @@ def extract_surface(
     if not valid.any():
         raise VolumeError(f"{where}: no column has a non-zero voxel; cannot extract a surface")
     z = volume.origin[2] + dz * top.astype(float)
+    if check_orientation:
+        near, far = near_far_brightness(volume)
+        if near < far:
+            up = volume.metadata.get("up", "+z")
+            flipped = ("-" if up[0] == "+" else "+") + up[1]
+            warnings.warn(
+                f"{where}: the data under the extracted surface (mean gray {near:.0f}) is darker than at the far "
+                f"end of the beams ({far:.0f}); the volume looks upside down — load it with up={flipped!r}?",
+                SurfaceOrientationWarning,
+                stacklevel=2,
+            )
 
     # 2. outliers: holes in the topmost layer show as pits below the local median.
     size = (max(3, int(round(median_mm * 1e-3 / dx)) | 1), max(3, int(round(median_mm * 1e-3 / dy)) | 1))

@@ -80,3 +80,15 @@ def test_plus_volume_surface_has_no_holes(plus_path):
 def test_heightmap_resolution_must_be_positive():
     with pytest.raises(ValueError, match="resolution"):
         extract_surface(surface_volume()).heightmap(resolution=0.0)
+
+
+def test_upside_down_volume_warns(plus_path):
+    import warnings
+
+    from sono_mj.surface import SurfaceOrientationWarning
+
+    with pytest.warns(SurfaceOrientationWarning, match="up='-z'"):
+        extract_surface(load_volume(plus_path, up="+z"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SurfaceOrientationWarning)
+        extract_surface(load_volume(plus_path, up="-z"))
