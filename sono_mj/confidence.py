@@ -1,0 +1,382 @@
+"""Ultrasound confidence maps (Karamalis et al., random walks) and the ROI mean c_t.
+
+The map follows the official MATLAB code of Karamalis et al. (Medical Image Analysis
+16(6), 2012), which MONAI >= 1.4 (``monai.data.UltrasoundConfidenceMap``, mode "B",
+sink mode "all") reproduces. For a B-mode image ``I`` of ``h`` rows (depth, row 0 at the
+probe face) and ``w`` columns (scanlines):
+
+1. min-max normalisation ``x = (I - min I) / (max I - min I + eps)``
+   (``eps`` the float64 machine epsilon, so a constant image gives ``x = 0``);
+2. attenuation weighting ``x(r, c) <- x(r, c) * (1 - exp(-alpha * d_r))`` with the
+   depth ``d_r = r / (h - 1)`` in [0, 1];
+3. an 8-connected graph on the pixels. For every edge ``e = (p, q)`` let
+   ``s_e = |x_p - x_q|``; then ``s_e <- s_e / (max_e s_e + eps)``, ``s_e <- s_e + gamma``
+   on horizontal and diagonal edges, ``s_e <- s_e / (max_e s_e + eps)`` again, and the
+   edge weight is ``w_e = exp(-beta * s_e) + 1e-5``;
+4. the graph Laplacian ``L = D - W`` (``D`` the weighted degrees). The top row is
+   seeded with 1 (source, the transducer), the bottom row with 0 (sink); the map is the
+   random-walk probability ``x_U`` of the unseeded pixels ``U`` (rows 1 .. h-2) solving
+   the Dirichlet problem ``L_UU x_U = -L_UM x_M = W_U,top 1``; seeds keep their labels.
+
+``L_UU`` is symmetric positive definite (every pixel reaches a seed through vertical
+edges of weight >= 1e-5), has the same sparsity for every image of a given shape, and
+only its values change from frame to frame. :class:`ConfidenceMapSolver` therefore
+builds, once per image shape, a nested-dissection ordering of the pixel grid (a
+geometric one: recursively cut the larger side of the rectangle with a one-pixel line,
+which separates an 8-connected grid), the lower-triangular pattern of the permuted
+matrix and the symbolic Cholesky factorisation; each image then costs a vectorised
+weight computation, one gather into the fixed pattern, a numeric supernodal Cholesky
+factorisation ``P L_UU P^T = R R^T`` and two triangular solves. The factorisation is
+CHOLMOD's (through ``cvxopt``) when that package is importable; otherwise SciPy's
+SuperLU with the same ordering and diagonal pivoting, which gives the same solution
+to rounding but is slower (see ``docs/confidence.md``).
+
+Degenerate inputs have a defined result: a constant or all-zero image (probe off the
+patient) gives ``x = 0`` everywhere, so vertical edges weigh ``2`` and horizontal and
+diagonal ones ``exp(-beta) + 1e-5`` (a depth ramp); an image of 2 rows is all seeds
+(row 0 is 1, row 1 is 0); an image of 1 row is all source (1, as in the reference,
+whose source label is written last).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from sono_mj.exceptions import ConfidenceError
+
+__all__ = ["ConfidenceMapSolver", "confidence_map", "nested_dissection_order", "roi_slices", "ROI_SHAPE", "ROI_REFERENCE_IMAGE"]
+
+#: The paper's ROI (rows, columns) on its 150 x 150 image.
+ROI_SHAPE = (110, 90)
+#: The image size the ROI is defined on.
+ROI_REFERENCE_IMAGE = (150, 150)
+
+_EPS = float(np.finfo(np.float64).eps)
+_WEIGHT_FLOOR = 1e-5
+_MODES = ("exact",)
+
+try:  # CHOLMOD (supernodal Cholesky with symbolic reuse), bundled by cvxopt wheels.
+    from cvxopt import cholmod as _cholmod
+    from cvxopt import matrix as _cvx_matrix
+    from cvxopt import spmatrix as _cvx_spmatrix
+
+    _HAVE_CHOLMOD = True
+except ImportError:  # pragma: no cover - exercised only without cvxopt
+    _HAVE_CHOLMOD = False
+
+
+def roi_slices(shape: tuple[int, int]) -> tuple[slice, slice]:
+    """The ROI over which c_t is averaged, as ``(row slice, column slice)``.
+
+    The paper uses 110 x 90 px of its 150 x 150 image. Placement (documented choice):
+    centred in both directions, i.e. rows 20..129 (110 rows of depth starting below
+    the 20-row near field, where the map is ~1 for every image, and ending 20 rows
+    above the sink row, where it is ~0) and columns 30..119 (90 scanlines centred).
+    For other image sizes the ROI scales proportionally:
+    ``rows = max(1, round(h * 110 / 150))``, ``cols = max(1, round(w * 90 / 150))``,
+    each centred (``start = (n - size) // 2``).
+
+    Raises:
+        ConfidenceError: ``shape`` is not two positive integers.
+    """
+    try:
+        h, w = (int(v) for v in shape)
+    except (TypeError, ValueError) as exc:
+        raise ConfidenceError(f"roi_slices: shape must be (rows, columns), got {shape!r}") from exc
+    if h < 1 or w < 1:
+        raise ConfidenceError(f"roi_slices: shape must be positive, got {shape!r}")
+    rh = max(1, min(h, round(h * ROI_SHAPE[0] / ROI_REFERENCE_IMAGE[0])))
+    rw = max(1, min(w, round(w * ROI_SHAPE[1] / ROI_REFERENCE_IMAGE[1])))
+    r0 = (h - rh) // 2
+    c0 = (w - rw) // 2
+    return slice(r0, r0 + rh), slice(c0, c0 + rw)
+
+
+def nested_dissection_order(rows: int, cols: int, leaf: int = 12) -> np.ndarray:
+    """Geometric nested-dissection ordering of a ``rows x cols`` 8-connected grid.
+
+    Node ``(i, j)`` has the row-major id ``i * cols + j``. A rectangle is cut across its
+    longer side by a one-node line (which separates an 8-connected grid); the two
+    halves are ordered first, recursively, and the separator last. Rectangles with
+    at most ``leaf**2`` nodes are ordered row-major. Returns ``perm`` with
+    ``perm[k]`` = the id of the k-th node eliminated.
+    """
+    out: list[np.ndarray] = []
+    stack: list[tuple[int, int, int, int, bool]] = [(0, rows, 0, cols, False)]
+    # Iterative post-order: a popped "emit" entry writes its separator after its children.
+    while stack:
+        i0, i1, j0, j1, emit = stack.pop()
+        hr, hc = i1 - i0, j1 - j0
+        if hr <= 0 or hc <= 0:
+            continue
+        if emit:
+            if hc >= hr:
+                m = (j0 + j1) // 2
+                out.append(np.arange(i0, i1) * cols + m)
+            else:
+                m = (i0 + i1) // 2
+                out.append(m * cols + np.arange(j0, j1))
+            continue
+        if hr * hc <= leaf * leaf or (hr <= 2 and hc <= 2):
+            ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
+            out.append((ii * cols + jj).ravel())
+            continue
+        stack.append((i0, i1, j0, j1, True))
+        if hc >= hr:
+            m = (j0 + j1) // 2
+            stack.append((i0, i1, m + 1, j1, False))
+            stack.append((i0, i1, j0, m, False))
+        else:
+            m = (i0 + i1) // 2
+            stack.append((m + 1, i1, j0, j1, False))
+            stack.append((i0, m, j0, j1, False))
+    perm = np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+    return perm.astype(np.int64)
+
+
+def _validate(image: np.ndarray) -> np.ndarray:
+    """Return ``image`` as a finite float64 (h, w) array or raise :class:`ConfidenceError`."""
+    arr = np.asarray(image)
+    if arr.ndim != 2:
+        raise ConfidenceError(f"confidence map needs a 2-D (rows, columns) image, got shape {arr.shape}")
+    if arr.size == 0:
+        raise ConfidenceError(f"confidence map needs a non-empty image, got shape {arr.shape}")
+    if arr.dtype == object or np.iscomplexobj(arr) or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise ConfidenceError(f"confidence map needs a real numeric image, got dtype {arr.dtype}")
+    x = arr.astype(np.float64)
+    if not np.isfinite(x).all():
+        bad = np.argwhere(~np.isfinite(x))[0]
+        raise ConfidenceError(
+            f"confidence map needs finite pixels; pixel {tuple(int(v) for v in bad)} is {x[tuple(bad)]} "
+            f"({int((~np.isfinite(x)).sum())} non-finite pixels)"
+        )
+    return x
+
+
+def _edge_weights(x: np.ndarray, alpha: float, beta: float, gamma: float):
+    """Edge weights of the 8-connected graph of the (raw, finite) image ``x``.
+
+    Returns ``(wv, wh, wd, wa)``: vertical ``(r, c)-(r+1, c)`` of shape (h-1, w),
+    horizontal ``(r, c)-(r, c+1)`` (h, w-1), diagonal ``(r, c)-(r+1, c+1)`` (h-1, w-1)
+    and anti-diagonal ``(r, c+1)-(r+1, c)`` (h-1, w-1); see the module docstring.
+    """
+    h = x.shape[0]
+    x = (x - x.min()) / (np.ptp(x) + _EPS)
+    depth = np.linspace(0.0, 1.0, h)
+    x = x * (1.0 - np.exp(-alpha * depth))[:, None]
+    sv = np.abs(x[1:, :] - x[:-1, :])
+    sh = np.abs(x[:, 1:] - x[:, :-1])
+    sd = np.abs(x[1:, 1:] - x[:-1, :-1])
+    sa = np.abs(x[1:, :-1] - x[:-1, 1:])
+    parts = (sv, sh, sd, sa)
+    m1 = max([0.0] + [float(p.max()) for p in parts if p.size])
+    den1 = m1 + _EPS
+    sv = sv / den1
+    sh = sh / den1 + gamma
+    sd = sd / den1 + gamma
+    sa = sa / den1 + gamma
+    m2 = max([0.0] + [float(p.max()) for p in (sv, sh, sd, sa) if p.size])
+    k = -beta / (m2 + _EPS)
+    return tuple(np.exp(k * p) + _WEIGHT_FLOOR for p in (sv, sh, sd, sa))
+
+
+@dataclass
+class _GridSystem:
+    """Everything reusable for one image shape: pattern, ordering, factorisation."""
+
+    shape: tuple[int, int]
+    n: int  # unknowns, (h-2) * w
+    order: np.ndarray  # order[k] = row-major unknown id eliminated k-th
+    gather: np.ndarray  # CSC data of the permuted lower triangle = values[gather]
+    indptr: np.ndarray
+    indices: np.ndarray
+    backend: str
+    _cvx_a: object = None
+    _cvx_f: object = None
+    _csc_full: sp.csc_matrix | None = None
+    _full_gather: np.ndarray | None = None
+
+    @classmethod
+    def build(cls, shape: tuple[int, int], backend: str) -> "_GridSystem":
+        h, w = shape
+        nr = h - 2
+        n = nr * w
+        ids = np.arange(n).reshape(nr, w)
+        # Value vector layout (see _values): [diag (n) | vertical | horizontal | diag | anti].
+        blocks_i = [ids.ravel()]
+        blocks_j = [ids.ravel()]
+        blocks_i += [ids[:-1, :].ravel(), ids[:, :-1].ravel(), ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()]
+        blocks_j += [ids[1:, :].ravel(), ids[:, 1:].ravel(), ids[1:, 1:].ravel(), ids[1:, :-1].ravel()]
+        gi = np.concatenate(blocks_i)
+        gj = np.concatenate(blocks_j)
+        order = nested_dissection_order(nr, w)
+        inv = np.empty(n, dtype=np.int64)
+        inv[order] = np.arange(n)
+        pi, pj = inv[gi], inv[gj]
+        row = np.maximum(pi, pj)  # lower triangle of P A P^T
+        col = np.minimum(pi, pj)
+        src = np.arange(gi.size)
+        key = col * n + row
+        srt = np.argsort(key, kind="stable")
+        col_s, row_s = col[srt], row[srt]
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        np.add.at(indptr, col_s + 1, 1)
+        indptr = np.cumsum(indptr)
+        sysm = cls(shape=shape, n=n, order=order, gather=src[srt], indptr=indptr, indices=row_s, backend=backend)
+        if backend == "cholmod":
+            sysm._cvx_a = _cvx_spmatrix(
+                np.ones(sysm.gather.size), row_s.astype(int).tolist(), col_s.astype(int).tolist(), (n, n)
+            )
+            # spmatrix stores CCS sorted by (col, row): the same order as ours.
+            _cholmod.options["supernodal"] = 2
+            _cholmod.options["postorder"] = True
+            ident = _cvx_matrix(np.arange(n, dtype=np.int64).tolist(), tc="i")
+            # Symbolic analysis on a representative SPD matrix with this pattern.
+            vals = np.full(sysm.gather.size, -1.0)
+            vals[np.flatnonzero(row_s == col_s)] = 10.0
+            sysm._cvx_a.V = _cvx_matrix(vals)
+            sysm._cvx_f = _cholmod.symbolic(sysm._cvx_a, p=ident)
+        else:
+            # Full symmetric CSC of P A P^T for SuperLU (natural column order).
+            fi = np.concatenate([row, col[row != col]])
+            fj = np.concatenate([col, row[row != col]])
+            fsrc = np.concatenate([src, src[row != col]])
+            fkey = fj * n + fi
+            fs = np.argsort(fkey, kind="stable")
+            fptr = np.zeros(n + 1, dtype=np.int64)
+            np.add.at(fptr, fj[fs] + 1, 1)
+            sysm._csc_full = sp.csc_matrix((np.ones(fs.size), fi[fs], np.cumsum(fptr)), shape=(n, n))
+            sysm._full_gather = fsrc[fs]
+        return sysm
+
+    def solve(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Solve ``A x = rhs`` where ``A``'s entries are ``values`` in the build layout.
+
+        ``rhs`` and the result are in row-major unknown order.
+        """
+        b = rhs[self.order]
+        if self.backend == "cholmod":
+            self._cvx_a.V = _cvx_matrix(values[self.gather])
+            try:
+                _cholmod.numeric(self._cvx_a, self._cvx_f)
+            except ArithmeticError as exc:  # pragma: no cover - SPD by construction
+                raise ConfidenceError(f"confidence system of shape {self.shape} is not positive definite") from exc
+            bb = _cvx_matrix(b)
+            _cholmod.solve(self._cvx_f, bb)
+            y = np.frombuffer(bb, dtype=np.float64)
+        else:
+            a = self._csc_full
+            a.data = values[self._full_gather]
+            lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            y = lu.solve(b)
+        x = np.empty(self.n)
+        x[self.order] = y
+        return x
+
+
+class ConfidenceMapSolver:
+    """Confidence maps for a stream of images, reusing per-shape work.
+
+    Args:
+        alpha: attenuation coefficient of the depth weighting ``1 - exp(-alpha d)``.
+        beta: sensitivity of the edge weights ``exp(-beta s) + 1e-5``.
+        gamma: penalty added to horizontal and diagonal edge differences.
+        mode: ``"exact"`` -- the Dirichlet problem solved by a direct sparse Cholesky
+            factorisation (agrees with MONAI to ~1e-11).
+
+    ``solver(image)`` returns the (h, w) float64 map in [0, 1]; ``solver.roi_mean(image)``
+    the mean over :func:`roi_slices` (the paper's c_t). For each new image shape the
+    solver computes and caches the nested-dissection ordering, the sparsity pattern
+    and the symbolic factorisation; later images of that shape only redo the weights,
+    the numeric factorisation and the solves. Not thread-safe (one solver per env).
+
+    Raises:
+        ConfidenceError: bad parameters, or (on call) a non-2-D, empty, non-numeric or
+            non-finite image.
+    """
+
+    def __init__(self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05, mode: str = "exact") -> None:
+        for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
+            if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(float(value)):
+                raise ConfidenceError(f"confidence parameter {name} must be a finite number, got {value!r}")
+            if float(value) < 0:
+                raise ConfidenceError(f"confidence parameter {name} must be >= 0, got {value!r}")
+        if mode not in _MODES:
+            raise ConfidenceError(f"confidence mode must be one of {_MODES}, got {mode!r}")
+        self.alpha = float(alpha)
+        self.beta = float(beta)
+        self.gamma = float(gamma)
+        self.mode = mode
+        self.backend = "cholmod" if _HAVE_CHOLMOD else "superlu"
+        self._systems: dict[tuple[int, int], _GridSystem] = {}
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_systems"] = {}  # factorisation objects are not picklable; rebuilt lazily
+        return state
+
+    def _system(self, shape: tuple[int, int]) -> _GridSystem:
+        sysm = self._systems.get(shape)
+        if sysm is None:
+            sysm = _GridSystem.build(shape, self.backend)
+            self._systems[shape] = sysm
+        return sysm
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """The confidence map of ``image`` (float64, shape of ``image``, values in [0, 1])."""
+        x = _validate(image)
+        h, w = x.shape
+        out = np.zeros((h, w))
+        out[0, :] = 1.0
+        if h <= 2:
+            return out
+        wv, wh, wd, wa = _edge_weights(x, self.alpha, self.beta, self.gamma)
+        # Weighted degree of every pixel (all 8 neighbours, seeds included).
+        deg = np.zeros((h, w))
+        deg[:-1, :] += wv
+        deg[1:, :] += wv
+        deg[:, :-1] += wh
+        deg[:, 1:] += wh
+        deg[:-1, :-1] += wd
+        deg[1:, 1:] += wd
+        deg[:-1, 1:] += wa
+        deg[1:, :-1] += wa
+        # Right-hand side: weights from the first unknown row (image row 1) to the source row.
+        rhs = np.zeros((h - 2, w))
+        rhs[0, :] += wv[0, :]
+        rhs[0, 1:] += wd[0, :]
+        rhs[0, :-1] += wa[0, :]
+        values = np.concatenate(
+            [
+                deg[1:-1].ravel(),
+                -wv[1:-1].ravel(),
+                -wh[1:-1].ravel(),
+                -wd[1:-1].ravel(),
+                -wa[1:-1].ravel(),
+            ]
+        )
+        sol = self._system((h, w)).solve(values, rhs.ravel())
+        out[1:-1, :] = np.clip(sol.reshape(h - 2, w), 0.0, 1.0)
+        return out
+
+    def roi_mean(self, image: np.ndarray) -> float:
+        """c_t: the mean confidence over :func:`roi_slices` of the image."""
+        cmap = self(image)
+        rs, cs = roi_slices(cmap.shape)
+        return float(cmap[rs, cs].mean())
+
+
+def confidence_map(
+    image: np.ndarray, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05, mode: str = "exact"
+) -> np.ndarray:
+    """One-off confidence map of ``image``; see :class:`ConfidenceMapSolver` and the module docstring.
+
+    For a stream of images create one :class:`ConfidenceMapSolver` and call it, so the
+    per-shape ordering and symbolic factorisation are reused.
+    """
+    return ConfidenceMapSolver(alpha, beta, gamma, mode)(image)
