@@ -1,0 +1,413 @@
+"""The paper's quantitative evaluation (Table I of SonoRL, Sec. IV-C).
+
+Protocol: the setting's test volumes, ``cases_per_volume`` (3) seeded random starts on
+each (24 cases for 8 volumes), the test-time termination rules (step size reduced to 0,
+out of the patient, 120 steps), every metric computed from the pose the probe actually
+reached (with the robot: the arm's achieved pose). The start pose of case ``k`` on
+volume ``i`` depends only on ``(seed, i, k)``, so every policy of one table starts from
+the same 24 poses. Rows for the random and expert baselines sit beside any checkpoints.
+
+Usage::
+
+    python -m eval.evaluate --setting intra --robot none \\
+        --checkpoint "SonoRL w/o conf=runs/intra_noconf" --checkpoint "SonoRL w/ conf=runs/intra_conf" \\
+        --out results/intra
+    python -m eval.evaluate --policy expert --policy random --out results/baselines
+
+writes ``table.md`` and ``table.json`` (rows and every case) under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
+from eval.metrics import EpisodeMetrics, episode_metrics, summarise
+from eval.policy import EvalPolicy, load_checkpoint_policy, make_baseline, parse_checkpoint_spec
+from sono_mj.exceptions import SonoMJError
+from sono_mj.pose import ProbePose
+from sono_mj.volume import Volume
+
+ENV_ID = "SonoMJ/ProbeNav-v0"
+
+#: The paper's Table I (Li et al., ICRA 2021), for reference beside our rows:
+#: (delta d + delta theta, position mm, orientation deg, SSIM, success, steps), mean and std.
+PAPER_TABLE: dict[str, list[tuple[str, tuple[tuple[float, float] | None, ...], float | None, float | None]]] = {
+    "intra": [
+        ("SonoRL w/o conf (paper)", ((0.34, 0.15), (5.85, 6.77), (13.00, 32.20), (0.66, 0.18)), 0.79, 61),
+        ("SonoRL w/ conf (paper)", ((0.35, 0.13), (4.91, 4.44), (4.65, 2.61), (0.67, 0.21)), 0.92, 66),
+    ],
+    "inter": [
+        ("SonoRL w/o conf (paper)", ((0.16, 0.17), (21.87, 15.30), (39.93, 61.04), (0.43, 0.16)), 0.21, 63),
+        ("SonoRL w/ conf (paper)", ((0.18, 0.17), (13.93, 11.58), (29.12, 51.46), (0.50, 0.23)), 0.46, 76),
+    ],
+}
+INTRA_OBSERVER = ("Intra-observer errors (paper)", (None, (4.30, 1.53), (3.34, 1.60), (0.68, 0.14)), None, None)
+
+
+@dataclass(frozen=True)
+class TestCase:
+    """One navigation test: a volume and a seeded start."""
+
+    volume_index: int
+    case: int
+    seed: int
+
+
+def case_seed(seed: int, volume_index: int, case: int) -> int:
+    """Reset seed of case ``case`` on volume ``volume_index`` (independent streams)."""
+    return int(np.random.SeedSequence([int(seed), int(volume_index), int(case)]).generate_state(1)[0])
+
+
+def make_cases(num_volumes: int, cases_per_volume: int = 3, seed: int = 0) -> list[TestCase]:
+    """The protocol's cases: ``cases_per_volume`` seeded starts on every volume."""
+    return [TestCase(i, k, case_seed(seed, i, k)) for i in range(num_volumes) for k in range(cases_per_volume)]
+
+
+def make_env(
+    setting: str = "intra",
+    robot: str = "none",
+    volumes: Sequence[Volume | str | Path] | None = None,
+    voxel_mm: float = 0.5,
+    max_steps: int = 120,
+    **env_kwargs: Any,
+) -> gym.Env:
+    """The test environment: the setting's test split (or ``volumes``), test-time rules."""
+    return gym.make(
+        ENV_ID,
+        volumes=volumes,
+        setting=setting,
+        split="test",
+        voxel_mm=voxel_mm,
+        robot=robot,
+        mode="test",
+        max_steps=max_steps,
+        **env_kwargs,
+    )
+
+
+StepCallback = Callable[[gym.Env, np.ndarray, dict[str, Any], int | None], None]
+
+
+def run_episode(
+    env: gym.Env,
+    policy: EvalPolicy,
+    case: TestCase,
+    on_step: StepCallback | None = None,
+) -> EpisodeMetrics:
+    """Run one test case to its test-time termination and measure it.
+
+    ``on_step(env, obs, info, action)`` is called after the reset (``action=None``) and
+    after every step (used by the renderer).
+    """
+    base = env.unwrapped
+    obs, info = env.reset(seed=case.seed, options={"volume_index": case.volume_index})
+    policy.reset(case.seed)
+    start = ProbePose.from_matrix(info["probe_pose"])
+    goal = ProbePose.from_matrix(info["goal_pose"])
+    if on_step is not None:
+        on_step(env, obs, info, None)
+    improvements: list[float] = []
+    confidence_changes: list[float] = []
+    while True:
+        action = policy.act(obs, env)
+        obs, _, terminated, truncated, info = env.step(action)
+        improvements.append(float(info["delta_d"]) + float(info["delta_theta"]))
+        if info.get("confidence") is not None:
+            confidence_changes.append(float(info.get("delta_c", 0.0)))
+        if on_step is not None:
+            on_step(env, obs, info, action)
+        if terminated or truncated:
+            break
+    return episode_metrics(
+        step_improvements=improvements,
+        achieved=ProbePose.from_matrix(info["probe_pose"]),
+        goal=goal,
+        final_image=base.image,
+        goal_image=base.goal_image(),
+        volume_index=case.volume_index,
+        volume_name=info.get("volume_name", ""),
+        case=case.case,
+        seed=case.seed,
+        final_event=info["event"],
+        start=start,
+        confidence_changes=confidence_changes or None,
+    )
+
+
+@dataclass
+class RowResult:
+    """One row of the table: a policy's cases and their summary."""
+
+    label: str
+    kind: str
+    cases: list[EpisodeMetrics]
+    summary: dict[str, Any]
+    source: str = ""
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "kind": self.kind,
+            "source": self.source,
+            "summary": self.summary,
+            "cases": [c.to_dict() for c in self.cases],
+            "skipped": self.skipped,
+        }
+
+
+@dataclass
+class Evaluation:
+    """A whole table: the protocol and one row per policy."""
+
+    protocol: dict[str, Any]
+    rows: list[RowResult]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"protocol": self.protocol, "rows": [r.to_dict() for r in self.rows]}
+
+
+def data_source(env: gym.Env, volumes: Sequence[Any] | None = None) -> str:
+    """What the environment's data is: the synthetic cohort, the analytic phantom (the
+    env's fallback before the cohort exists) or volumes given by the caller."""
+    base = env.unwrapped
+    source = str(base.get_volume(0).metadata.get("source", "")) if base.num_volumes else ""
+    if volumes is not None:
+        return "analytic phantom" if source == "sono_mj.phantom" else "given volumes"
+    if source == "sono_mj.phantom":
+        return "analytic phantom (cohort not available)"
+    return "synthetic cohort"
+
+
+def evaluate(
+    policies: Sequence[tuple[EvalPolicy, str, str]],
+    setting: str = "intra",
+    robot: str = "none",
+    seed: int = 0,
+    volumes: Sequence[Volume | str | Path] | None = None,
+    voxel_mm: float = 0.5,
+    cases_per_volume: int = 3,
+    max_steps: int = 120,
+    max_volumes: int | None = None,
+    progress: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+) -> Evaluation:
+    """Evaluate ``policies`` = ``[(policy, kind, source), ...]`` on the same test cases.
+
+    Each policy runs in an environment with ``env_kwargs`` updated by the policy's own
+    ``env_kwargs`` (e.g. the image size of a checkpoint); environments with equal
+    settings are shared.
+    """
+    from tqdm.auto import tqdm
+
+    envs: dict[str, gym.Env] = {}
+
+    def env_for(policy: EvalPolicy) -> gym.Env:
+        kwargs = dict(env_kwargs or {})
+        kwargs.update(policy.env_kwargs)
+        key = json.dumps(kwargs, sort_keys=True, default=str)
+        if key not in envs:
+            envs[key] = make_env(setting, robot, volumes, voxel_mm, max_steps, **kwargs)
+        return envs[key]
+
+    first = env_for(policies[0][0])
+    num_volumes = first.unwrapped.num_volumes
+    if max_volumes is not None:
+        num_volumes = min(num_volumes, int(max_volumes))
+    cases = make_cases(num_volumes, cases_per_volume, seed)
+    rows: list[RowResult] = []
+    bar = tqdm(total=len(cases) * len(policies), desc="evaluating", unit="case", disable=not progress, file=sys.stderr)
+    try:
+        for policy, kind, source in policies:
+            env = env_for(policy)
+            results: list[EpisodeMetrics] = []
+            skipped: list[dict[str, Any]] = []
+            for case in cases:
+                bar.set_postfix_str(f"{policy.label} vol {case.volume_index} case {case.case}")
+                try:
+                    results.append(run_episode(env, policy, case))
+                except SonoMJError as err:  # e.g. a volume the robot cannot reach
+                    warnings.warn(f"{policy.label}: case {case} skipped: {err}", stacklevel=2)
+                    skipped.append({"volume_index": case.volume_index, "case": case.case, "error": str(err)})
+                bar.update(1)
+            summary = summarise(results) if results else {"cases": 0}
+            rows.append(RowResult(policy.label, kind, results, summary, source, skipped))
+    finally:
+        bar.close()
+        for env in envs.values():
+            env.close()
+    volume_names = [first.unwrapped.get_volume(i).name for i in range(num_volumes)]
+    protocol = {
+        "setting": setting,
+        "split": "test",
+        "robot": robot,
+        "seed": seed,
+        "data": data_source(first, volumes),
+        "voxel_mm": voxel_mm,
+        "volumes": volume_names,
+        "cases_per_volume": cases_per_volume,
+        "cases": len(cases),
+        "max_steps": max_steps,
+        "termination": "test-time: step size reduced to 0, out of patient, max_steps",
+        "success": "final position error < 10 mm and orientation error < 10 deg (achieved pose)",
+        "env_kwargs": {k: (list(v) if isinstance(v, tuple) else v) for k, v in (env_kwargs or {}).items()},
+        "start_seeds": [c.seed for c in cases],
+    }
+    return Evaluation(protocol, rows)
+
+
+# -- tables -------------------------------------------------------------------------------
+def _pm(mean: float, std: float, digits: int) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "--"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _paper_row(label: str, stats: tuple[tuple[float, float] | None, ...], success: float | None, steps: float | None) -> str:
+    cells = [label]
+    for value, digits in zip(stats, (2, 2, 2, 2)):
+        cells.append("--" if value is None else _pm(value[0], value[1], digits))
+    cells.append("--" if success is None else f"{100 * success:.0f} %")
+    cells.append("--" if steps is None else f"{steps:.0f}")
+    return "| " + " | ".join(cells) + " |"
+
+
+HEADER = "| Method | Δd + Δθ per step | Position error (mm) | Orientation error (°) | SSIM | Success rate | Steps |"
+RULE = "| --- | --- | --- | --- | --- | --- | --- |"
+
+
+def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
+    """The table in the paper's layout, plus the protocol and the paper's rows."""
+    p = evaluation.protocol
+    lines = [
+        f"# Probe navigation towards the standard plane: {p['setting']}-patient setting",
+        "",
+        f"Test split of the {p['data']}, {len(p['volumes'])} volumes x {p['cases_per_volume']} seeded starts = "
+        f"{p['cases']} cases (seed {p['seed']}); robot: `{p['robot']}`; test-time termination, at most "
+        f"{p['max_steps']} steps. Errors from the achieved probe pose; success: < 10 mm and < 10°; "
+        "mean ± sample standard deviation over the cases.",
+        "",
+        HEADER,
+        RULE,
+    ]
+    for row in evaluation.rows:
+        s = row.summary
+        if not s.get("cases"):
+            lines.append(f"| {row.label} | (no case completed) | | | | | |")
+            continue
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    row.label,
+                    _pm(s["pose_improvement"]["mean"], s["pose_improvement"]["std"], 2),
+                    _pm(s["position_error_mm"]["mean"], s["position_error_mm"]["std"], 2),
+                    _pm(s["orientation_error_deg"]["mean"], s["orientation_error_deg"]["std"], 2),
+                    _pm(s["ssim"]["mean"], s["ssim"]["std"], 2),
+                    f"{100 * s['success_rate']:.0f} % ({s['successes']}/{s['cases']})",
+                    f"{s['steps']['mean']:.1f}",
+                ]
+            )
+            + " |"
+        )
+    if paper_reference and p["setting"] in PAPER_TABLE:
+        lines += ["", "For reference, the paper's Table I (real volumes, no robot):", "", HEADER, RULE]
+        lines.append(_paper_row(*INTRA_OBSERVER))
+        for entry in PAPER_TABLE[p["setting"]]:
+            lines.append(_paper_row(*entry))
+    skipped = [(r.label, s) for r in evaluation.rows for s in r.skipped]
+    if skipped:
+        lines += ["", "Skipped cases:", ""] + [f"- {label}: volume {s['volume_index']} case {s['case']}: {s['error']}" for label, s in skipped]
+    return "\n".join(lines) + "\n"
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj)}")
+
+
+def write_outputs(evaluation: Evaluation, out: str | Path) -> tuple[Path, Path]:
+    """Write ``table.md`` and ``table.json`` under ``out``; returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md, js = out / "table.md", out / "table.json"
+    md.write_text(markdown_table(evaluation))
+    js.write_text(json.dumps(evaluation.to_dict(), indent=2, default=_json_default) + "\n")
+    return md, js
+
+
+# -- command line -------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m eval.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="[LABEL=]PATH",
+                        help="a training checkpoint (file, checkpoint dir or run dir); repeatable; "
+                        "'LABEL=PATH' names the row, e.g. 'SonoRL w/ conf=runs/conf'")
+    parser.add_argument("--policy", action="append", default=[], choices=("random", "expert"),
+                        help="baseline rows (repeatable); default: both, before any checkpoint")
+    parser.add_argument("--no-baselines", action="store_true", help="only the checkpoints (no random/expert rows)")
+    parser.add_argument("--setting", default="intra", choices=("intra", "inter"))
+    parser.add_argument("--robot", default="none", choices=("none", "iiwa", "iiwa-kinematic"))
+    parser.add_argument("--seed", type=int, default=0, help="seed of the start poses")
+    parser.add_argument("--cases-per-volume", type=int, default=3)
+    parser.add_argument("--max-volumes", type=int, default=None, help="use only the first N test volumes (quick runs)")
+    parser.add_argument("--max-steps", type=int, default=120)
+    parser.add_argument("--voxel-mm", type=float, default=0.5, help="cohort voxel size")
+    parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("ROWS", "COLS"),
+                        help="image shape of the baselines' environment (checkpoints use their own)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", default="results/eval", help="output directory for table.md and table.json")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    policies: list[tuple[EvalPolicy, str, str]] = []
+    # --policy alone: just those baselines; otherwise both baselines beside the checkpoints
+    baselines = args.policy or ([] if args.no_baselines else ["random", "expert"])
+    for name in dict.fromkeys(baselines):
+        policies.append((make_baseline(name), name, "baseline"))
+    for spec in args.checkpoint:
+        label, path = parse_checkpoint_spec(spec)
+        policy = load_checkpoint_policy(path, label=label, device=args.device)
+        policies.append((policy, "checkpoint", str(path)))
+    if not policies:
+        print("nothing to evaluate: give --policy or --checkpoint", file=sys.stderr)
+        return 2
+    env_kwargs = {"image_shape": tuple(args.image_size)} if args.image_size else {}
+    evaluation = evaluate(
+        policies,
+        setting=args.setting,
+        robot=args.robot,
+        seed=args.seed,
+        voxel_mm=args.voxel_mm,
+        cases_per_volume=args.cases_per_volume,
+        max_steps=args.max_steps,
+        max_volumes=args.max_volumes,
+        progress=not args.no_progress,
+        env_kwargs=env_kwargs,
+    )
+    md, js = write_outputs(evaluation, args.out)
+    print(md.read_text())
+    print(f"wrote {md} and {js}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,237 @@
+"""Evaluation (Table I) and headless rendering (Fig. 5 panels): eval/."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from eval.evaluate import TestCase as EvalCase
+from eval.evaluate import case_seed, evaluate, make_cases, make_env, markdown_table, write_outputs
+from eval.metrics import episode_metrics, image_ssim, is_success, mean_std, summarise
+from eval.policy import ExpertPolicy, RandomPolicy, parse_checkpoint_spec
+from sono_mj.phantom import make_phantom
+from sono_mj.pose import ProbePose, rotation_about
+
+COLUMNS = ("pose_improvement", "position_error_mm", "orientation_error_deg", "ssim", "steps")
+
+
+@pytest.fixture(scope="module")
+def volumes():
+    """Two phantom 'test volumes' at 2 mm voxels (fast)."""
+    return [make_phantom(voxel_mm=2.0, seed=s) for s in range(2)]
+
+
+@pytest.fixture(scope="module")
+def baseline_eval(volumes):
+    return evaluate(
+        [(RandomPolicy(), "random", "baseline"), (ExpertPolicy(), "expert", "baseline")],
+        volumes=volumes, cases_per_volume=3, seed=0, progress=False,
+    )
+
+
+def _assert_finite_row(summary: dict) -> None:
+    for column in COLUMNS:
+        assert math.isfinite(summary[column]["mean"]) and math.isfinite(summary[column]["std"]), column
+    assert 0.0 <= summary["success_rate"] <= 1.0
+
+
+# -- metrics ---------------------------------------------------------------------------
+def test_ssim_of_goal_image_with_itself_is_one(volumes):
+    env = make_env(volumes=volumes)
+    env.reset(seed=0, options={"volume_index": 0})
+    goal = env.unwrapped.goal_image()
+    assert image_ssim(goal, goal) == pytest.approx(1.0, abs=1e-12)
+    assert image_ssim(np.zeros((20, 20), np.uint8), np.zeros((20, 20), np.uint8)) == pytest.approx(1.0, abs=1e-12)
+    assert image_ssim(env.unwrapped.image, goal) < 0.9
+    with pytest.raises(ValueError):
+        image_ssim(goal, goal[:-1])
+    env.close()
+
+
+def test_episode_metrics_use_pose_errors_of_the_achieved_pose():
+    goal = ProbePose.upright([0.05, 0.08, 0.07], yaw=0.3)
+    achieved = ProbePose(goal.position + [0.003, 0.0, 0.004], goal.rotation @ rotation_about("x", np.deg2rad(6.0)))
+    image = (np.arange(400).reshape(20, 20) % 251).astype(np.uint8)
+    m = episode_metrics(step_improvements=[1.0, 0.5, -0.5], achieved=achieved, goal=goal, final_image=image,
+                        goal_image=image, start=goal.with_position(goal.position + [0.02, 0, 0]))
+    assert m.position_error_mm == pytest.approx(5.0)
+    assert m.orientation_error_deg == pytest.approx(6.0)
+    assert m.start_position_error_mm == pytest.approx(20.0)
+    assert m.pose_improvement == pytest.approx(1.0 / 3.0)
+    assert m.steps == 3 and m.success and m.ssim == pytest.approx(1.0)
+    assert not is_success(10.0, 0.0) and not is_success(0.0, 10.0) and is_success(9.99, 9.99)
+    assert mean_std([1.0, 3.0]) == pytest.approx((2.0, math.sqrt(2.0)))
+    assert mean_std([4.0]) == (4.0, 0.0)
+    row = summarise([m, m])
+    assert row["success_rate"] == 1.0 and row["position_error_mm"]["std"] == 0.0
+
+
+# -- the protocol ------------------------------------------------------------------------
+def test_cases_are_seeded_three_per_volume():
+    cases = make_cases(8, 3, seed=0)
+    assert len(cases) == 24 and len({c.seed for c in cases}) == 24
+    assert [c.volume_index for c in cases[:4]] == [0, 0, 0, 1]
+    assert make_cases(8, 3, seed=0) == cases and make_cases(8, 3, seed=1) != cases
+    assert case_seed(0, 2, 1) == cases[7].seed
+
+
+def test_baselines_every_column_finite_expert_high_random_low(baseline_eval):
+    random_row, expert_row = baseline_eval.rows
+    assert [r.summary["cases"] for r in baseline_eval.rows] == [6, 6]
+    for row in baseline_eval.rows:
+        _assert_finite_row(row.summary)
+    # measured on the 2 phantom volumes x 3 starts: expert 6/6, random 0/6
+    assert expert_row.summary["success_rate"] >= 5 / 6
+    assert random_row.summary["success_rate"] <= 1 / 6
+    assert expert_row.summary["position_error_mm"]["mean"] < 3.0
+    assert expert_row.summary["orientation_error_deg"]["mean"] < 3.0
+    assert expert_row.summary["pose_improvement"]["mean"] > 0.3 > abs(random_row.summary["pose_improvement"]["mean"])
+    assert expert_row.summary["ssim"]["mean"] > random_row.summary["ssim"]["mean"]
+    # both rows start from the same poses
+    starts = [[(c.start_position_error_mm, c.start_orientation_error_deg) for c in r.cases] for r in baseline_eval.rows]
+    assert starts[0] == starts[1]
+    assert all(c.final_event in ("step_size_zero", "out_of_patient", "max_steps") for r in baseline_eval.rows for c in r.cases)
+
+
+def test_final_errors_match_the_environment(volumes):
+    env = make_env(volumes=volumes)
+    case = EvalCase(1, 0, case_seed(0, 1, 0))
+    from eval.evaluate import run_episode
+
+    infos = []
+    m = run_episode(env, ExpertPolicy(), case, on_step=lambda e, o, info, a: infos.append(info))
+    assert len(infos) == m.steps + 1
+    assert m.position_error_mm == pytest.approx(infos[-1]["position_error_mm"], abs=1e-9)
+    assert m.orientation_error_deg == pytest.approx(infos[-1]["orientation_error_deg"], abs=1e-6)
+    assert m.success == bool(infos[-1]["is_success"])
+    env.close()
+
+
+def test_tables_markdown_and_json(baseline_eval, tmp_path):
+    md, js = write_outputs(baseline_eval, tmp_path / "out")
+    text = md.read_text()
+    assert "| Random |" in text and "| Expert (oracle) |" in text and "SonoRL w/ conf (paper)" in text
+    assert "100 % (6/6)" in text
+    data = json.loads(js.read_text())
+    assert data["protocol"]["cases"] == 6 and len(data["protocol"]["start_seeds"]) == 6
+    assert [r["label"] for r in data["rows"]] == ["Random", "Expert (oracle)"]
+    assert len(data["rows"][1]["cases"]) == 6
+    assert markdown_table(baseline_eval).count("\n| ") >= 5
+
+
+def test_cli_writes_both_tables(volumes, tmp_path, monkeypatch):
+    import eval.evaluate as ev
+
+    real = ev.make_env
+    monkeypatch.setattr(ev, "make_env", lambda setting, robot, vols, voxel_mm, max_steps, **kw: real(setting, robot, volumes, voxel_mm, max_steps, **kw))
+    assert ev.main(["--policy", "expert", "--cases-per-volume", "1", "--max-volumes", "1", "--out", str(tmp_path), "--no-progress"]) == 0
+    data = json.loads((tmp_path / "table.json").read_text())
+    assert data["protocol"]["cases"] == 1 and data["rows"][0]["label"] == "Expert (oracle)"
+    assert (tmp_path / "table.md").exists()
+
+
+def test_checkpoint_spec_parsing(tmp_path):
+    assert parse_checkpoint_spec("w/ conf=runs/a") == ("w/ conf", "runs/a")
+    assert parse_checkpoint_spec("runs/a") == (None, "runs/a")
+
+
+def test_smoke_checkpoint_evaluates_with_finite_columns(volumes, tmp_path):
+    torch = pytest.importorskip("torch")
+    save_checkpoint = pytest.importorskip("train.checkpoint").save_checkpoint
+    SonoNet16 = pytest.importorskip("train.sononet").SonoNet16
+    from eval.policy import load_checkpoint_policy
+
+    torch.manual_seed(0)
+    net = SonoNet16(in_channels=4, num_outputs=10, width=0.25)
+    # a run's final network file, as train.dqn writes it
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": [32, 32], "frame_stack": 4}, run / "q_network.pt")
+    # and a training checkpoint directory
+    state = {"q_net": net.state_dict(), "target_net": net.state_dict(), "net_config": net.config(),
+             "config": {"conf": True, "image_shape": (32, 32), "frame_stack": 4, "probe": "linear"}}
+    ckpt = save_checkpoint(tmp_path / "run2", "step_000000030", state, None)
+
+    p1 = load_checkpoint_policy(run, label="smoke")
+    p2 = load_checkpoint_policy(tmp_path / "run2")  # run dir -> checkpoints/latest
+    p3 = load_checkpoint_policy(ckpt)
+    assert p1.env_kwargs["image_shape"] == (32, 32) and p2.env_kwargs["image_shape"] == (32, 32)
+    assert p2.label == "SonoRL w/ conf" and p1.label == "smoke"
+    obs = np.random.default_rng(0).integers(0, 255, size=(4, 32, 32), dtype=np.uint8)
+    assert p1.act(obs, None) == p2.act(obs, None) == p3.act(obs, None)
+    result = evaluate([(p1, "checkpoint", str(run))], volumes=volumes, cases_per_volume=1, max_volumes=1,
+                      max_steps=15, progress=False)
+    _assert_finite_row(result.rows[0].summary)
+    assert result.rows[0].summary["steps"]["mean"] <= 15
+
+
+# -- rendering ----------------------------------------------------------------------------
+PROBE_RGB = np.array([217, 0, 217])
+
+
+def _probe_pixels(region: np.ndarray, tol: int) -> int:
+    return int(np.sum(np.all(np.abs(region.astype(int) - PROBE_RGB) <= tol, axis=-1)))
+
+
+def test_render_headless_video_decodes_with_probe_visible(volumes, tmp_path, monkeypatch):
+    import imageio.v3 as iio
+
+    from eval.render import VideoWriter, record_rollout, write_gif, write_sheet
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = make_env(volumes=volumes, max_steps=6)
+    video = VideoWriter(tmp_path / "rollout.mp4", fps=4)
+    frames: list[np.ndarray] = []
+
+    def both(frame):
+        frames.append(frame)
+        video(frame)
+
+    from eval.panels import RolloutFigure
+
+    boxes = {}
+    orig_render = RolloutFigure.render
+
+    def spy(self):
+        boxes.setdefault("scene", self.panel_box("scene"))
+        boxes.setdefault("goal", self.panel_box("goal"))
+        return orig_render(self)
+
+    monkeypatch.setattr(RolloutFigure, "render", spy)
+    try:
+        record = record_rollout(env, ExpertPolicy(), EvalCase(0, 0, case_seed(0, 0, 0)), on_frame=both,
+                                size=(640, 352), keep_width=320, progress=False)
+    finally:
+        video.close()
+        env.close()
+    assert record.frames == record.metrics.steps + 1 == 7
+    decoded = list(iio.imiter(tmp_path / "rollout.mp4"))
+    assert len(decoded) == 7
+    assert all(f.shape == (352, 640, 3) for f in decoded)
+    r0, r1, c0, c1 = boxes["scene"]
+    for frame in (frames[0], frames[-1], decoded[-1]):
+        scene = frame[r0:r1, c0:c1]
+        assert scene.std() > 20.0  # not blank
+    # the probe (magenta body) is drawn in the 3-D panel and nowhere in the goal image
+    assert _probe_pixels(frames[-1][r0:r1, c0:c1], tol=40) > 30
+    g0, g1, h0, h1 = boxes["goal"]
+    assert _probe_pixels(frames[-1][g0:g1, h0:h1], tol=40) == 0
+    # it moves with the probe
+    assert not np.array_equal(frames[0][r0:r1, c0:c1], frames[-1][r0:r1, c0:c1])
+
+    gif = write_gif(tmp_path / "r.gif", record.kept, fps=4)
+    gif_frames = iio.imread(gif, index=None)
+    assert gif_frames.shape[0] == 7 and gif_frames.shape[2] == 320
+    sheet = iio.imread(write_sheet(tmp_path / "s.png", record.kept, count=4, columns=2))
+    assert sheet.shape[0] > 2 * record.kept[0].shape[0] and sheet.shape[1] > 2 * 320
+
+
+def test_configure_gl_keeps_an_explicit_choice(monkeypatch):
+    from eval.render import configure_gl
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert configure_gl() == "osmesa"
