@@ -1,0 +1,201 @@
+"""Compliant probe control: a Cartesian impedance realised with native MuJoCo actuators.
+
+Control law (all terms computed inside MuJoCo, no Python per physics step)::
+
+    tau = J_t^T [ K (x* - x) - D xdot ]                      Cartesian impedance at probe_face
+        + K_q (q_ik - q) - D_q qdot                          joint posture servo (weak)
+        + g(q)                                               gravity compensation (body gravcomp)
+
+* translation in the *surface frame* at the commanded skin point, axes
+  ``(t1, t2, n)``: ``t1`` = world x projected on the tangent plane, ``n`` the outward
+  skin normal; stiffness ``k_t`` (2000 N/m, the paper's) along t1, t2 and ``k_n``
+  (50 N/m, the paper's) along n with the set point ``press_force / k_n`` *below* the
+  skin, so the probe presses with ``press_force`` (5 N) along -n. The contact stops it
+  at the skin; the force varies by only ``k_n`` x (indentation error), 0.05 N/mm.
+* rotation: stiffness ``k_r`` about the axes of the commanded probe frame.
+* the posture servo pulls the 7 joints towards the IK solution (it resolves the
+  redundancy; at equilibrium it agrees with the Cartesian terms because the IK
+  solution puts the probe face exactly on the commanded pose).
+
+Each actuator is a MuJoCo position actuator with a site transmission on
+``probe_face`` and a ``refsite`` on a mocap body (``surface_target``,
+``probe_target``); the joints' ``actuatorfrcrange`` clamps the summed torque of all
+actuators to the published joint torques.
+
+:class:`FastSurface` evaluates ``SurfaceMap.height`` / ``.normal`` with the same
+formulas (bilinear, clamped; central differences at half the grid spacing) in plain
+numpy for one point, about 20x faster than the scipy path.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from sono_mj.pose import ProbePose
+from sono_mj.robot.kinematics import JOINT_NAMES
+from sono_mj.surface import SurfaceMap
+
+
+class FastSurface:
+    """Scalar bilinear ``height(x, y)`` and ``normal(x, y)`` identical to :class:`SurfaceMap`'s."""
+
+    def __init__(self, surface: SurfaceMap) -> None:
+        self.surface = surface
+        self.h = np.asarray(surface.heights, dtype=float)
+        self.x0, self.y0, self.dx, self.dy = surface.x0, surface.y0, surface.dx, surface.dy
+        self.nx, self.ny = self.h.shape
+
+    def height(self, x: float, y: float) -> float:
+        u = min(max((x - self.x0) / self.dx, 0.0), self.nx - 1.0)
+        v = min(max((y - self.y0) / self.dy, 0.0), self.ny - 1.0)
+        i, j = min(int(u), self.nx - 2), min(int(v), self.ny - 2)
+        fu, fv = u - i, v - j
+        h = self.h
+        return float(
+            (1 - fu) * ((1 - fv) * h[i, j] + fv * h[i, j + 1]) + fu * ((1 - fv) * h[i + 1, j] + fv * h[i + 1, j + 1])
+        )
+
+    def normal(self, x: float, y: float) -> np.ndarray:
+        hx, hy = 0.5 * self.dx, 0.5 * self.dy
+        gx = (self.height(x + hx, y) - self.height(x - hx, y)) / (2 * hx)
+        gy = (self.height(x, y + hy) - self.height(x, y - hy)) / (2 * hy)
+        n = np.array([-gx, -gy, 1.0])
+        return n / np.linalg.norm(n)
+
+    def frame(self, x: float, y: float) -> tuple[np.ndarray, np.ndarray]:
+        """Skin point ``(x, y, h)`` and rotation with columns ``(t1, t2, n)``.
+
+        ``t1 = (e_x - n_x n) / |.|`` (world x on the tangent plane), ``t2 = n x t1``.
+        """
+        n = self.normal(x, y)
+        t1 = np.array([1.0 - n[0] * n[0], -n[0] * n[1], -n[0] * n[2]])
+        t1 /= np.sqrt(t1 @ t1)
+        t2 = np.array([n[1] * t1[2] - n[2] * t1[1], n[2] * t1[0] - n[0] * t1[2], n[0] * t1[1] - n[1] * t1[0]])
+        return np.array([x, y, self.height(x, y)]), np.column_stack([t1, t2, n])
+
+
+def mat2quat(r: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=float).reshape(-1))
+    return q
+
+
+class ImpedanceController:
+    """Handles of one compiled scene: targets, posture set points, state readout."""
+
+    CART = ("cart_t1", "cart_t2", "cart_n", "cart_rx", "cart_ry", "cart_rz")
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, surface: FastSurface, press_force: float, k_normal: float):
+        self.model, self.data, self.surface = model, data, surface
+        self.press_depth = press_force / k_normal
+        self.site = model.site("probe_face").id
+        self.cart = np.array([model.actuator(n).id for n in self.CART])
+        self.posture = np.array([model.actuator(f"posture{i}").id for i in range(1, 8)])
+        self.velocity = np.array([model.actuator(f"velocity{i}").id for i in range(1, 8)])
+        self.feedforward = np.array([model.actuator(f"feedforward{i}").id for i in range(1, 8)])
+        self.qadr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
+        self.vadr = np.array([model.jnt_dofadr[model.joint(n).id] for n in JOINT_NAMES])
+        self.mocap_surface = model.body("surface_target").mocapid[0]
+        self.mocap_probe = model.body("probe_target").mocapid[0]
+        self.touch = model.sensor_adr[model.sensor("probe_touch").id]
+        self.tip = model.geom("probe_tip").id
+        self.patient = model.geom("patient").id
+        self.robot_geoms = np.flatnonzero(model.geom_contype == 2)
+        self.normal = np.array([0.0, 0.0, 1.0])
+        self.data.ctrl[self.cart] = 0.0
+        self.data.ctrl[self.cart[2]] = -self.press_depth
+
+    # -- targets ----------------------------------------------------------------------
+    def set_target(self, position: np.ndarray, rotation: np.ndarray, q_posture: np.ndarray | None = None) -> None:
+        """Commanded probe pose: skin frame at ``position[:2]`` and the orientation ``rotation``."""
+        p, frame = self.surface.frame(float(position[0]), float(position[1]))
+        p[2] = position[2]
+        d = self.data
+        d.mocap_pos[self.mocap_surface] = p
+        d.mocap_quat[self.mocap_surface] = mat2quat(frame)
+        d.mocap_pos[self.mocap_probe] = p
+        d.mocap_quat[self.mocap_probe] = mat2quat(rotation)
+        self.normal = frame[:, 2]
+        d.ctrl[self.cart] = 0.0
+        d.ctrl[self.cart[2]] = -self.press_depth
+        if q_posture is not None:
+            d.ctrl[self.posture] = q_posture
+
+    def set_reference_fast(self, position: np.ndarray, frame_quat: np.ndarray, quat: np.ndarray) -> None:
+        """Set the mocap targets directly (skin point, surface-frame quaternion, probe quaternion)."""
+        d = self.data
+        d.mocap_pos[self.mocap_surface] = position
+        d.mocap_quat[self.mocap_surface] = frame_quat
+        d.mocap_pos[self.mocap_probe] = position
+        d.mocap_quat[self.mocap_probe] = quat
+
+    def set_joint_reference(self, q: np.ndarray, qd: np.ndarray | None = None, qdd: np.ndarray | None = None) -> None:
+        """Joint trajectory servo set points; feedforward ``M(q) qdd`` with the current mass matrix."""
+        d = self.data
+        d.ctrl[self.posture] = q
+        d.ctrl[self.velocity] = 0.0 if qd is None else qd
+        if qdd is None:
+            d.ctrl[self.feedforward] = 0.0
+        else:
+            full = np.zeros(self.model.nv)
+            full[self.vadr] = qdd
+            out = np.zeros(self.model.nv)
+            mujoco.mj_mulM(self.model, d, out, full)
+            d.ctrl[self.feedforward] = out[self.vadr]
+
+    # -- readout ------------------------------------------------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self.qadr].copy()
+
+    def site_pose(self) -> ProbePose:
+        d = self.data
+        r = d.site_xmat[self.site].reshape(3, 3)
+        # re-orthonormalise (site_xmat is float64 already orthonormal to ~1e-15)
+        u, _, vt = np.linalg.svd(r)
+        return ProbePose(d.site_xpos[self.site].copy(), u @ vt)
+
+    def contact_force(self) -> float:
+        """Normal force (N) of the tip on the skin, from the touch sensor."""
+        return float(self.data.sensordata[self.touch])
+
+    def robot_contacts(self) -> list[tuple[str, str]]:
+        """Name pairs of contacts that involve an arm link (self or environment collision)."""
+        return robot_contacts(self.model, self.data)
+
+
+def robot_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[str, str]]:
+    """Name pairs of the active contacts that involve an arm link (geoms of contype 2)."""
+    if data.ncon == 0:
+        return []
+    pairs = np.asarray(data.contact.geom[: data.ncon]).reshape(-1, 2)
+    hit = (model.geom_contype[pairs] == 2).any(axis=1)
+    return [(model.geom(int(a)).name, model.geom(int(b)).name) for a, b in pairs[hit]]
+
+
+def min_jerk(t: float) -> tuple[float, float, float]:
+    """Minimum-jerk profile ``s = 10 t^3 - 15 t^4 + 6 t^5`` and its first two derivatives (t in [0, 1])."""
+    t = min(max(t, 0.0), 1.0)
+    s = t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
+    sd = 30.0 * t * t * (1.0 - t) ** 2
+    sdd = 60.0 * t * (1.0 - t) * (1.0 - 2.0 * t)
+    return s, sd, sdd
+
+
+def rotvec(r: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle) of a rotation matrix."""
+    q = mat2quat(r)
+    v = np.zeros(3)
+    mujoco.mju_quat2Vel(v, q, 1.0)
+    return v
+
+
+def expmap(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = v / angle
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * (kx @ kx)

@@ -1,0 +1,232 @@
+"""Run-time composition of the scanning scene with ``mujoco.MjSpec``.
+
+The scene for one volume is::
+
+    world
+    |-- bed (box) and a visual torso under the scanned patch
+    |-- patient: height field of ``surface.heightmap(resolution)``, placed so that its
+    |            elevation at world (x, y) is the volume's skin height there
+    |-- base (pose from :func:`default_base_pose`) -- iiwa link1..link7 -- flange site
+    |                                                  `-- probe (assets/c5_1b_probe.xml)
+    |                                                        `-- site probe_face = frame P
+    |-- mocap "surface_target": commanded skin point, axes (t1, t2, n) of the surface
+    `-- mocap "probe_target":   commanded probe orientation
+
+and six Cartesian impedance actuators with site transmission on ``probe_face``
+(MuJoCo's ``refsite``: the actuator length is the site's displacement, or rotation
+vector, in the reference site's frame along the gear axis), see
+:mod:`sono_mj.robot.control`.
+
+Why MjSpec and not dm_control.mjcf: the height field data, the base pose and the
+actuators referencing sites of two attached models are set directly on the spec and
+compiled in one call (a few ms), without writing PNG height maps or XML to disk, and
+with MuJoCo's own attach semantics (``MjSpec.attach`` at the flange site).
+
+Height field geometry (MuJoCo): a field of ``nrow x ncol`` samples over
+``[-sx, sx] x [-sy, sy]`` (column index along x, row index along y) with elevation
+``geom_z + data * sz`` (``data`` normalised to [0, 1]) and a solid base of thickness
+``sb`` below ``geom_z``. With ``(xs, ys, z) = surface.heightmap(r)`` we set
+``sx = (xs[-1] - xs[0]) / 2``, geom x at the centre, ``geom_z = min z``,
+``sz = max z - min z`` and ``data[row j, col i] = (z[i, j] - min z) / sz``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from sono_mj.exceptions import ConfigurationError
+from sono_mj.surface import SurfaceMap
+
+#: Repository ``assets/`` folder with the MJCF models.
+ASSETS = Path(__file__).resolve().parents[2] / "assets"
+IIWA_XML = ASSETS / "iiwa7.xml"
+PROBE_XML = ASSETS / "c5_1b_probe.xml"
+
+#: Collision bits: probe tip (1), arm links (2); the patient and bed collide with both.
+PATIENT_CONTYPE, PATIENT_CONAFFINITY = 1, 3
+_PROBE_PREFIX = "c5/"
+
+
+@dataclass(frozen=True)
+class SceneOptions:
+    """Parameters of the composed scene (SI units).
+
+    Attributes:
+        timestep: physics step (s).
+        hfield_resolution: grid spacing of the patient height field (m).
+        hfield_base: thickness of the height field's solid base (m).
+        contact_solref: (time constant s, damping ratio) of the tip-skin contact.
+        contact_solimp: MuJoCo solimp of the tip-skin contact.
+        k_tangential: Cartesian stiffness along the skin tangents (N/m).
+        k_normal: Cartesian stiffness along the skin normal (N/m).
+        press_force: pressing force along the inward normal at rest (N).
+        k_rotation: rotational stiffness (N m/rad).
+        damping_ratio: damping of the Cartesian axes relative to critical for
+            ``effective_mass`` / ``effective_inertia``.
+        effective_mass, effective_inertia: apparent mass (kg) and rotational inertia
+            (kg m^2) at the probe face used to set the Cartesian damping.
+        k_joint: stiffness of the joint trajectory servo (N m/rad).
+        d_joint: gain of the joint velocity servo (N m s/rad).
+        offscreen: size of the offscreen framebuffer (px).
+    """
+
+    timestep: float = 0.002
+    hfield_resolution: float = 0.002
+    hfield_base: float = 0.03
+    contact_solref: tuple[float, float] = (0.004, 1.0)
+    contact_solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    k_tangential: float = 2000.0
+    k_normal: float = 50.0
+    press_force: float = 5.0
+    k_rotation: float = 200.0
+    damping_ratio: float = 0.5
+    k_joint: float = 300.0
+    d_joint: float = 20.0
+    effective_mass: float = 3.0
+    effective_inertia: float = 0.02
+    offscreen: tuple[int, int] = (1280, 960)
+
+
+def _quat_from_matrix(r: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(r, dtype=float).reshape(-1))
+    return q
+
+
+def _strip(name: str) -> str:
+    return name[len(_PROBE_PREFIX) :] if name.startswith(_PROBE_PREFIX) else name
+
+
+def default_base_pose(surface: SurfaceMap, offset: float = 0.55, height: float = 0.29) -> tuple[np.ndarray, float]:
+    """Base position and yaw: beside the patient, facing the centre of the start region.
+
+    The start region is x in [0.3, 0.7] W, y in [0.2, 0.8] L (DESIGN.md). The base sits
+    ``offset`` metres on the -x side (the patient's left) of the region's centre and
+    ``height`` below its skin, so the probe face there is where the ``home`` keyframe
+    puts it (0.55 m in front of the base, 0.29 m above it, pointing down).
+    """
+    xs, ys = surface.xs, surface.ys
+    cx = xs[0] + 0.5 * (xs[-1] - xs[0])
+    cy = ys[0] + 0.5 * (ys[-1] - ys[0])
+    cz = float(surface.height(cx, cy))
+    return np.array([cx - offset, cy, cz - height]), 0.0
+
+
+def build_scene(
+    surface: SurfaceMap,
+    base_pos: np.ndarray,
+    base_yaw: float = 0.0,
+    options: SceneOptions | None = None,
+) -> mujoco.MjModel:
+    """Compose and compile the scene for one volume's skin surface (see module docstring)."""
+    opt = options or SceneOptions()
+    if opt.hfield_resolution <= 0:
+        raise ConfigurationError(f"hfield_resolution must be positive (m), got {opt.hfield_resolution}")
+    spec = mujoco.MjSpec.from_file(str(IIWA_XML))
+    spec.modelname = "sono_mj_scan"
+    spec.option.timestep = opt.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = opt.offscreen
+    spec.visual.quality.shadowsize = 2048
+
+    # -- robot base pose and pedestal
+    base = spec.body("base")
+    base.pos = np.asarray(base_pos, dtype=float)
+    base.quat = np.array([np.cos(base_yaw / 2), 0.0, 0.0, np.sin(base_yaw / 2)])
+    world = spec.worldbody
+    pedestal_h = max(0.05, float(base_pos[2]) - 0.0)
+    world.add_geom(
+        name="pedestal", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.14, 0.14, pedestal_h / 2],
+        pos=[base_pos[0], base_pos[1], base_pos[2] - pedestal_h / 2], rgba=[0.3, 0.3, 0.32, 1],
+        contype=0, conaffinity=0,
+    )
+
+    # -- probe at the flange
+    probe = mujoco.MjSpec.from_file(str(PROBE_XML))
+    spec.attach(probe, site=spec.site("flange"), prefix=_PROBE_PREFIX)
+    # keep the probe's own names (probe_face ...): strip the attach prefix again
+    for group in (spec.bodies, spec.geoms, spec.sites, spec.sensors, spec.meshes, spec.materials):
+        for element in group:
+            element.name = _strip(element.name)
+    for geom in spec.geoms:
+        geom.material, geom.meshname = _strip(geom.material), _strip(geom.meshname)
+    for sensor in spec.sensors:
+        sensor.objname = _strip(sensor.objname)
+
+    # -- joint trajectory servo gains
+    for i in range(1, 8):
+        spec.actuator(f"posture{i}").set_to_position(kp=opt.k_joint)
+        spec.actuator(f"velocity{i}").set_to_velocity(kv=opt.d_joint)
+
+    # -- gravity compensation of the arm and probe (a passive force, as the iiwa's own)
+    for body in spec.bodies:
+        if body.name.startswith("link") or body.name == "probe":
+            body.gravcomp = 1.0
+
+    # -- patient height field
+    xs, ys, z = surface.heightmap(resolution=opt.hfield_resolution)
+    zmin, zmax = float(z.min()), float(z.max())
+    sz = max(zmax - zmin, 1e-4)
+    hf = spec.add_hfield()
+    hf.name = "patient"
+    hf.nrow, hf.ncol = len(ys), len(xs)
+    hf.size = [(xs[-1] - xs[0]) / 2, (ys[-1] - ys[0]) / 2, sz, opt.hfield_base]
+    hf.userdata = ((z.T - zmin) / sz).astype(np.float32).reshape(-1).tolist()
+    cx, cy = 0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1])
+    world.add_geom(
+        name="patient", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="patient", pos=[cx, cy, zmin],
+        rgba=[0.86, 0.68, 0.58, 0.75], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
+        solref=list(opt.contact_solref), solimp=list(opt.contact_solimp),
+    )
+    # -- bed and a visual torso around the scanned patch (the patient lies prone along y)
+    bed_top = zmin - opt.hfield_base - 0.12
+    world.add_geom(
+        name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.35, 1.0, 0.05], pos=[cx, cy + 0.25, bed_top - 0.05],
+        rgba=[0.25, 0.4, 0.55, 1], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
+    )
+    torso_top = zmin - 0.002
+    world.add_geom(
+        name="torso", type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.18, 0.45, (torso_top - bed_top) / 2], pos=[cx, cy + 0.2, 0.5 * (torso_top + bed_top)],
+        rgba=[0.80, 0.62, 0.52, 0.45], contype=0, conaffinity=0, group=1,
+    )
+    world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
+        pos=[cx, cy, min(bed_top - 0.6, float(base_pos[2]) - 0.01)], rgba=[0.55, 0.55, 0.55, 1],
+        contype=0, conaffinity=0,
+    )
+    world.add_light(pos=[cx, cy, zmax + 2.0], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7], castshadow=True)
+    world.add_light(pos=[cx - 1.0, cy - 1.0, zmax + 1.5], dir=[1, 1, -1], diffuse=[0.4, 0.4, 0.4], castshadow=False)
+    world.add_camera(
+        name="overview", pos=[cx + 0.75, cy - 0.95, zmax + 0.65],
+        xyaxes=[0.78, 0.62, 0.0, -0.27, 0.34, 0.90],
+    )
+
+    # -- mocap targets and the Cartesian impedance actuators
+    for name in ("surface_target", "probe_target"):
+        body = world.add_body(name=name, mocap=True, pos=[cx, cy, zmax])
+        body.add_site(name=name, size=[0.004, 0, 0], rgba=[1, 0, 1, 0.5], group=5)
+    m_eff, i_eff, zeta = opt.effective_mass, opt.effective_inertia, opt.damping_ratio
+    axes = (
+        ("cart_t1", "surface_target", [1, 0, 0, 0, 0, 0], opt.k_tangential, m_eff),
+        ("cart_t2", "surface_target", [0, 1, 0, 0, 0, 0], opt.k_tangential, m_eff),
+        ("cart_n", "surface_target", [0, 0, 1, 0, 0, 0], opt.k_normal, m_eff),
+        ("cart_rx", "probe_target", [0, 0, 0, 1, 0, 0], opt.k_rotation, i_eff),
+        ("cart_ry", "probe_target", [0, 0, 0, 0, 1, 0], opt.k_rotation, i_eff),
+        ("cart_rz", "probe_target", [0, 0, 0, 0, 0, 1], opt.k_rotation, i_eff),
+    )
+    for name, ref, gear, k, inertia in axes:
+        act = spec.add_actuator(name=name, target="probe_face", refsite=ref)
+        act.trntype = mujoco.mjtTrn.mjTRN_SITE
+        act.gear = gear
+        kv = 2.0 * zeta * np.sqrt(k * inertia)
+        if name == "cart_n":
+            kv = 2.0 * zeta * np.sqrt(opt.k_tangential * inertia)  # normal axis: damped as the tangents
+        act.set_to_position(kp=k, kv=kv)
+        act.ctrllimited = False
+    return spec.compile()
