@@ -59,6 +59,7 @@ ROI_REFERENCE_IMAGE = (150, 150)
 _EPS = float(np.finfo(np.float64).eps)
 _WEIGHT_FLOOR = 1e-5
 _MODES = ("exact",)
+_ND_LEAF = 4  # nested-dissection leaf side (px); 4 measured fastest with CHOLMOD (docs/confidence.md)
 
 try:  # CHOLMOD (supernodal Cholesky with symbolic reuse), bundled by cvxopt wheels.
     from cvxopt import cholmod as _cholmod
@@ -97,7 +98,7 @@ def roi_slices(shape: tuple[int, int]) -> tuple[slice, slice]:
     return slice(r0, r0 + rh), slice(c0, c0 + rw)
 
 
-def nested_dissection_order(rows: int, cols: int, leaf: int = 12) -> np.ndarray:
+def nested_dissection_order(rows: int, cols: int, leaf: int = 4) -> np.ndarray:
     """Geometric nested-dissection ordering of a ``rows x cols`` 8-connected grid.
 
     Node ``(i, j)`` has the row-major id ``i * cols + j``. A rectangle is cut across its
@@ -214,7 +215,7 @@ class _GridSystem:
         blocks_j += [ids[1:, :].ravel(), ids[:, 1:].ravel(), ids[1:, 1:].ravel(), ids[1:, :-1].ravel()]
         gi = np.concatenate(blocks_i)
         gj = np.concatenate(blocks_j)
-        order = nested_dissection_order(nr, w)
+        order = nested_dissection_order(nr, w, _ND_LEAF)
         inv = np.empty(n, dtype=np.int64)
         inv[order] = np.arange(n)
         pi, pj = inv[gi], inv[gj]
