@@ -1,0 +1,175 @@
+"""On-disk cache of the cohort: build once, reuse while its key matches.
+
+Location: ``cache_dir`` argument, else the ``SONO_MJ_CACHE`` environment variable, else
+``platformdirs.user_cache_dir("sono-mj")`` (e.g. ``~/.cache/sono-mj`` on Linux). Each cohort
+lives in its own folder named after its key (generator version, seed, voxel size, goal
+level and side) and holds one ``.npz`` per volume with its ``.goal.json`` sidecar (written
+by :func:`sono_mj.save_volume`) and a ``manifest.json``. A cohort is valid when the
+manifest's key matches and every file it lists exists with the recorded size; files that
+are missing or damaged are regenerated, the rest reused. A changed key is a new folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from sono_mj.cohort import generator
+from sono_mj.cohort.splits import cohort_ids, split_ids
+from sono_mj.exceptions import ConfigurationError, VolumeError
+from sono_mj.volume import Volume, goal_path, load_volume, save_volume
+
+ENV_VAR = "SONO_MJ_CACHE"
+MANIFEST = "manifest.json"
+
+
+def cache_root(cache_dir: str | os.PathLike | None = None) -> Path:
+    """The cache root: argument, else ``$SONO_MJ_CACHE``, else the user cache dir."""
+    if cache_dir is not None:
+        return Path(cache_dir).expanduser()
+    env = os.environ.get(ENV_VAR)
+    if env:
+        return Path(env).expanduser()
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("sono-mj"))
+
+
+def cohort_key(seed: int = 0, voxel_mm: float = 0.5) -> dict:
+    """What identifies a cohort build (any change means a rebuild)."""
+    if int(seed) != seed:
+        raise ConfigurationError(f"cohort seed must be an integer, got {seed!r}")
+    generator._check_args(0, 0, voxel_mm)
+    return {
+        "generator_version": generator.GENERATOR_VERSION,
+        "seed": int(seed),
+        "voxel_mm": round(float(voxel_mm), 6),
+        "level": generator.GOAL_LEVEL,
+        "side": generator.GOAL_SIDE,
+        "volumes": len(cohort_ids(seed)),
+    }
+
+
+def _key_hash(key: dict) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def cohort_dir(seed: int = 0, voxel_mm: float = 0.5, cache_dir: str | os.PathLike | None = None) -> Path:
+    """The folder of the cohort with this key (it need not exist yet)."""
+    key = cohort_key(seed, voxel_mm)
+    vox = f"{key['voxel_mm']:g}".replace(".", "p")
+    return cache_root(cache_dir) / f"cohort-v{key['generator_version']}-seed{key['seed']}-{vox}mm-{_key_hash(key)}"
+
+
+def _file_name(subject: int, scan: int) -> str:
+    return f"sub{subject:02d}_scan{scan}.npz"
+
+
+def _read_manifest(folder: Path, key: dict) -> dict:
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    if not isinstance(manifest, dict) or manifest.get("key") != key or not isinstance(manifest.get("files"), dict):
+        return {}
+    return manifest
+
+
+def _file_ok(folder: Path, name: str, entry: dict) -> bool:
+    path = folder / name
+    try:
+        return path.stat().st_size == entry.get("size") and goal_path(path).stat().st_size == entry.get("sidecar_size")
+    except OSError:
+        return False
+
+
+def _write_json_atomic(path: Path, content: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(content, indent=2))
+    os.replace(tmp, path)
+
+
+def is_valid(seed: int = 0, voxel_mm: float = 0.5, cache_dir: str | os.PathLike | None = None) -> bool:
+    """Whether the cached cohort of this key is complete and intact."""
+    folder = cohort_dir(seed, voxel_mm, cache_dir)
+    key = cohort_key(seed, voxel_mm)
+    manifest = _read_manifest(folder, key)
+    files = manifest.get("files", {})
+    names = [_file_name(s, k) for s, k in cohort_ids(seed)]
+    return bool(manifest.get("complete")) and all(n in files and _file_ok(folder, n, files[n]) for n in names)
+
+
+def build_cohort(
+    seed: int = 0,
+    voxel_mm: float = 0.5,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> Path:
+    """Generate the cohort of ``seed`` at ``voxel_mm`` into the cache; returns its folder.
+
+    Reuses every volume already there and intact under the same key; writes the manifest
+    after each volume, so an interrupted build resumes where it stopped.
+    """
+    key = cohort_key(seed, voxel_mm)
+    folder = cohort_dir(seed, voxel_mm, cache_dir)
+    manifest = _read_manifest(folder, key)
+    files: dict = dict(manifest.get("files", {}))
+    ids = cohort_ids(seed)
+    todo = [(s, k) for s, k in ids if not (_file_name(s, k) in files and _file_ok(folder, _file_name(s, k), files[_file_name(s, k)]))]
+    if not todo and manifest.get("complete"):
+        return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=f"sono-mj cohort ({key['voxel_mm']:g} mm)", unit="vol")
+    try:
+        for subject, scan in todo:
+            name = _file_name(subject, scan)
+            volume = generator.generate_volume(subject, scan, seed=seed, voxel_mm=voxel_mm)
+            tmp = folder / f".{name[:-4]}.{os.getpid()}.tmp.npz"
+            save_volume(volume, tmp, extra=volume.metadata)
+            os.replace(goal_path(tmp), goal_path(folder / name))
+            os.replace(tmp, folder / name)
+            files[name] = {
+                "subject": subject,
+                "scan": scan,
+                "size": (folder / name).stat().st_size,
+                "sidecar_size": goal_path(folder / name).stat().st_size,
+                "shape": list(volume.shape),
+            }
+            _write_json_atomic(folder / MANIFEST, {"key": key, "complete": False, "files": files})
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    _write_json_atomic(folder / MANIFEST, {"key": key, "complete": True, "files": files})
+    return folder
+
+
+def load_split(
+    setting: str = "intra",
+    part: str = "train",
+    seed: int = 0,
+    voxel_mm: float = 0.5,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> list[Volume]:
+    """The volumes (with goals and metadata) of ``part`` of ``setting``; builds the cache if needed."""
+    ids = split_ids(setting, part, seed)
+    folder = build_cohort(seed=seed, voxel_mm=voxel_mm, cache_dir=cache_dir, progress=progress)
+    volumes = []
+    for subject, scan in ids:
+        path = folder / _file_name(subject, scan)
+        try:
+            volumes.append(load_volume(path))
+        except VolumeError:
+            # damaged since the check: regenerate this one and retry once
+            (folder / MANIFEST).unlink(missing_ok=True)
+            folder = build_cohort(seed=seed, voxel_mm=voxel_mm, cache_dir=cache_dir, progress=progress)
+            volumes.append(load_volume(path))
+    return volumes
