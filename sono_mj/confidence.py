@@ -32,8 +32,9 @@ SuperLU with the same ordering and diagonal pivoting, which gives the same solut
 to rounding but is slower (see ``docs/confidence.md``).
 
 Degenerate inputs have a defined result: a constant or all-zero image (probe off the
-patient) gives ``x = 0`` everywhere, so vertical edges weigh ``2`` and horizontal and
-diagonal ones ``exp(-beta) + 1e-5`` (a depth ramp); an image of 2 rows is all seeds
+patient) gives ``x = 0`` everywhere, so vertical edges weigh ``1 + 1e-5`` and
+horizontal and diagonal ones ``exp(-beta) + 1e-5`` (for ``gamma > 0``): the map is
+then close to the linear ramp ``1 - r / (h - 1)`` in every column; an image of 2 rows is all seeds
 (row 0 is 1, row 1 is 0); an image of 1 row is all source (1, as in the reference,
 whose source label is written last).
 """
