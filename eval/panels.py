@@ -136,7 +136,7 @@ class RolloutFigure:
         fs = max(6.0, 9.0 * self._scale)
         self._fs = fs
         gs = self.fig.add_gridspec(2, 3, width_ratios=[1.75, 1.0, 1.0], height_ratios=[1.3, 1.0],
-                                   left=0.035, right=0.99, bottom=0.07, top=0.93, wspace=0.12, hspace=0.3)
+                                   left=0.035, right=0.96, bottom=0.07, top=0.93, wspace=0.14, hspace=0.3)
         self.title = self.fig.suptitle(title, fontsize=fs * 1.15, y=0.985)
         xs, ys, zs = surface_xyz
         lower, upper = (np.asarray(b, dtype=float) for b in bounds)
@@ -152,7 +152,7 @@ class RolloutFigure:
             ax = self.fig.add_subplot(cell)
             ax.set_axis_off()
             self.scene_image = ax.imshow(np.zeros((9, 16, 3), dtype=np.uint8), interpolation="bilinear")
-            ax.set_title("MuJoCo scene: arm, probe, patient, current / goal plane", fontsize=self._fs)
+            ax.set_title("MuJoCo scene: iiwa, probe, patient; image plane (cyan), goal plane (green)", fontsize=self._fs)
             self.ax_scene = ax
             return
         from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: F401  (registers 3d)
@@ -257,11 +257,28 @@ class RolloutFigure:
                                   bbox=dict(facecolor="black", alpha=0.55, edgecolor="none", pad=1.5))
 
     def _build_readout(self, cell: Any) -> None:
-        ax = self.fig.add_subplot(cell)
+        sub = cell.subgridspec(2, 1, height_ratios=[1.2, 1.0], hspace=0.08)
+        ax = self.fig.add_subplot(sub[0])
         ax.set_axis_off()
         self.ax_text = ax
         self.readout = ax.text(0.0, 1.0, "", transform=ax.transAxes, ha="left", va="top", family="monospace",
-                               fontsize=self._fs * 0.95, linespacing=1.45)
+                               fontsize=self._fs * 0.9, linespacing=1.4)
+        # errors over the steps: position (mm, left axis) and orientation (deg, right axis)
+        axe = self.fig.add_subplot(sub[1])
+        self.ax_err = axe
+        (self.err_d,) = axe.plot([], [], color="tab:blue", linewidth=1.4, label="position error (mm)")
+        axe.set_ylabel("mm", fontsize=self._fs * 0.8, color="tab:blue")
+        axe.set_xlabel("step", fontsize=self._fs * 0.8, labelpad=1)
+        axe.tick_params(labelsize=self._fs * 0.7)
+        axt = axe.twinx()
+        self.ax_err_deg = axt
+        (self.err_t,) = axt.plot([], [], color="tab:orange", linewidth=1.4, label="orientation error (deg)")
+        axt.set_ylabel("deg", fontsize=self._fs * 0.8, color="tab:orange")
+        axt.tick_params(labelsize=self._fs * 0.7)
+        axe.axhline(10.0, color="tab:blue", linewidth=0.6, linestyle=":")
+        axe.text(0.98, 0.95, "pose error: mm (blue), deg (orange)", transform=axe.transAxes, ha="right", va="top",
+                 fontsize=self._fs * 0.75)
+        self._errors: list[tuple[int, float, float]] = []
 
     # -- per step ---------------------------------------------------------------------
     def update(self, view: StepView) -> None:
@@ -305,21 +322,30 @@ class RolloutFigure:
             self.conf_image.set_data(np.zeros_like(view.image, dtype=float))
             self.conf_text.set_text("confidence map unavailable")
         self.readout.set_text(self._readout_text(view))
+        if view.step == 0:
+            self._errors = []
+        self._errors.append((view.step, view.position_error_mm, view.orientation_error_deg))
+        steps, d, t = (np.array(v, dtype=float) for v in zip(*self._errors))
+        self.err_d.set_data(steps, d)
+        self.err_t.set_data(steps, t)
+        xmax = max(10.0, float(steps[-1]) + 1.0)
+        self.ax_err.set_xlim(0.0, xmax)
+        self.ax_err.set_ylim(0.0, max(12.0, float(np.nanmax(d)) * 1.08))
+        self.ax_err_deg.set_ylim(0.0, max(12.0, float(np.nanmax(t)) * 1.08))
 
     @staticmethod
     def _readout_text(view: StepView) -> str:
-        lines = [
-            f"step        {view.step}",
-            f"event       {view.event}",
-            f"pos. error  {view.position_error_mm:7.2f} mm",
-            f"ori. error  {view.orientation_error_deg:7.2f} deg",
-            f"step size   {view.step_size_mm:4.0f} mm / {view.step_size_deg:.0f} deg",
-            f"tilt        {view.tilt_deg:7.2f} deg",
-        ]
         success = view.position_error_mm < 10.0 and view.orientation_error_deg < 10.0
-        lines.append(f"within 10 mm / 10 deg: {'yes' if success else 'no'}")
-        for key, value in (view.extra or {}).items():
-            lines.append(f"{key:<11} {value}")
+        lines = [
+            f"step {view.step:<4d} {view.event}",
+            f"error     {view.position_error_mm:6.2f} mm  {view.orientation_error_deg:6.2f} deg",
+            f"step size {view.step_size_mm:3.0f} mm / {view.step_size_deg:.0f} deg",
+            f"tilt      {view.tilt_deg:6.2f} deg",
+            f"< 10 mm and < 10 deg: {'yes' if success else 'no'}",
+        ]
+        extra = [f"{key} {value}" for key, value in (view.extra or {}).items()]
+        if extra:
+            lines.append("  ".join(extra))
         return "\n".join(lines)
 
     def render(self) -> np.ndarray:

@@ -139,6 +139,7 @@ class RolloutRecord:
     scene: str = "matplotlib"
     confidence: str = "none"
     frame_size: tuple[int, int] = (0, 0)  # (width, height)
+    boxes: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)  # panel pixel boxes (r0, r1, c0, c1)
 
 
 def record_rollout(
@@ -265,6 +266,9 @@ def record_rollout(
         if state["figure"] is not None:
             state["figure"].close()
     n = state["frames"]
+    boxes = {}
+    if state["figure"] is not None:
+        boxes = {name: state["figure"].panel_box(name) for name in ("scene", "top", "image", "goal", "confidence")}
     return RolloutRecord(
         frames=n,
         metrics=metrics,
@@ -273,6 +277,7 @@ def record_rollout(
         scene=used_scene["kind"],
         confidence=conf.kind,
         frame_size=(int(size[0]), int(size[1])),
+        boxes=boxes,
     )
 
 

@@ -191,17 +191,6 @@ def test_render_headless_video_decodes_with_probe_visible(volumes, tmp_path, mon
         frames.append(frame)
         video(frame)
 
-    from eval.panels import RolloutFigure
-
-    boxes = {}
-    orig_render = RolloutFigure.render
-
-    def spy(self):
-        boxes.setdefault("scene", self.panel_box("scene"))
-        boxes.setdefault("goal", self.panel_box("goal"))
-        return orig_render(self)
-
-    monkeypatch.setattr(RolloutFigure, "render", spy)
     try:
         record = record_rollout(env, ExpertPolicy(), EvalCase(0, 0, case_seed(0, 0, 0)), on_frame=both,
                                 size=(640, 352), keep_width=320, progress=False)
@@ -212,13 +201,13 @@ def test_render_headless_video_decodes_with_probe_visible(volumes, tmp_path, mon
     decoded = list(iio.imiter(tmp_path / "rollout.mp4"))
     assert len(decoded) == 7
     assert all(f.shape == (352, 640, 3) for f in decoded)
-    r0, r1, c0, c1 = boxes["scene"]
+    r0, r1, c0, c1 = record.boxes["scene"]
     for frame in (frames[0], frames[-1], decoded[-1]):
         scene = frame[r0:r1, c0:c1]
         assert scene.std() > 20.0  # not blank
     # the probe (magenta body) is drawn in the 3-D panel and nowhere in the goal image
     assert _probe_pixels(frames[-1][r0:r1, c0:c1], tol=40) > 30
-    g0, g1, h0, h1 = boxes["goal"]
+    g0, g1, h0, h1 = record.boxes["goal"]
     assert _probe_pixels(frames[-1][g0:g1, h0:h1], tol=40) == 0
     # it moves with the probe
     assert not np.array_equal(frames[0][r0:r1, c0:c1], frames[-1][r0:r1, c0:c1])
@@ -235,3 +224,26 @@ def test_configure_gl_keeps_an_explicit_choice(monkeypatch):
 
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     assert configure_gl() == "osmesa"
+
+
+def test_render_with_the_iiwa_shows_the_mujoco_scene():
+    """With the robot the 3-D panel is the backend's MuJoCo view (skipped without the iiwa backend or GL)."""
+    pytest.importorskip("sono_mj.backends.iiwa")
+    from eval.render import record_rollout
+
+    env = make_env(volumes=[make_phantom(voxel_mm=2.0, seed=0)], robot="iiwa", max_steps=3)
+    frames: list[np.ndarray] = []
+    try:
+        record = record_rollout(env, ExpertPolicy(), EvalCase(0, 0, case_seed(0, 0, 0)), on_frame=frames.append,
+                                size=(640, 352), keep_width=None, progress=False, confidence=False)
+    finally:
+        env.close()
+    if record.scene != "backend":
+        pytest.skip("the iiwa backend could not render off-screen here")
+    assert record.frames == record.metrics.steps + 1 == len(frames) == 4
+    assert all(f.shape == (352, 640, 3) for f in frames)
+    r0, r1, c0, c1 = record.boxes["scene"]
+    first, last = frames[0][r0:r1, c0:c1], frames[-1][r0:r1, c0:c1]
+    assert last.std() > 20.0  # not blank
+    assert not np.array_equal(first, last)  # the arm moved the probe
+    assert np.isfinite(record.metrics.position_error_mm)
