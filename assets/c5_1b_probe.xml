@@ -10,17 +10,19 @@
             sono_mj.imaging.ConvexProbe: radius 50 mm, 70 deg field of view) in the
             y-z plane, 0.022 thick along x (elevation), apex of the arc at z = 0.160;
             footprint 57 mm (along the array) x 22 mm.
-    tip     contact element: sphere r 0.003 whose lowest point is the face centre.
+    tip     contact element: sphere r 0.002 whose lowest point is the face centre.
 
   Frame: the body frame is the mount frame (= the flange frame {7}); the beam runs
   along +z. The site "probe_face" at (0, 0, 0.160) is the probe frame P of DESIGN.md:
   origin at the centre of the probe face, z_P along the beam into the patient, y_P
   along the transducer array, x_P normal to the image plane.
 
-  Contact: only the 3 mm tip sphere touches the patient (contype 1 / conaffinity 1,
+  Contact: only the 2 mm tip sphere touches the patient (contype 1 / conaffinity 1,
   frictionless condim 1, as on gel). It stands for the acoustic coupling point at the
   face centre: a rigid 50 mm arc would roll off its centre when tilted in-plane, where a
-  real probe indents the tissue. The curved face and the handle are visual only.
+  real probe indents the tissue. Tilted by beta against the skin normal, the sphere
+  holds the face centre r (1 - cos beta) above the skin (0.27 mm at 30 deg); the backend
+  aims its IK at that point so the servo and the contact agree. The curved face and the handle are visual only.
   The site "probe_touch" covers the tip for the touch sensor (normal contact force, N).
 -->
 <mujoco model="c5_1b_probe">
@@ -50,7 +52,7 @@
             material="probe_shell" contype="0" conaffinity="0" group="1"/>
       <geom name="probe_face_geom" type="mesh" mesh="c5_face" mass="0.02"
             material="probe_face" contype="0" conaffinity="0" group="1"/>
-      <geom name="probe_tip" type="sphere" size="0.003" pos="0 0 0.157" mass="0.001"
+      <geom name="probe_tip" type="sphere" size="0.002" pos="0 0 0.158" mass="0.001"
             contype="1" conaffinity="1" condim="1" solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"
             priority="1" group="3" rgba="0.1 0.6 1 1"/>
       <site name="probe_face" pos="0 0 0.160" size="0.002" rgba="0 1 0 1" group="4"/>

@@ -203,6 +203,7 @@ class IiwaBackend:
         self.ctrl = ImpedanceController(self.model, self.data, fast, self.options.press_force, self.options.k_normal)
         self.home = self.model.key("home").qpos[self.ctrl.qadr].copy()
         self.shoulder = self.base_pos + np.array([0.0, 0.0, DH_D[0]])
+        self.tip_radius = float(self.model.geom_size[self.model.geom("probe_tip").id, 0])
         self._heading_sign = self._yaw_sign()
         mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key("home").id)
         self.ctrl.set_joint_reference(self.home)
@@ -325,8 +326,9 @@ class IiwaBackend:
         start = self._check_pose(start)
         best = None
         seed = self._seed(start)
+        target = self._ik_target(start)
         for q0 in (seed, self.home):
-            res = self.ik.solve(start, q0, q_posture=q0, max_iters=300, dt=0.1)
+            res = self.ik.solve(target, q0, q_posture=q0, max_iters=300, dt=0.1)
             if best is None or (res.converged and not best.converged) or res.position_error < best.position_error:
                 best = res
             if res.converged and not self._collides(res.q):
@@ -358,7 +360,7 @@ class IiwaBackend:
             return self.reset(commanded)
         q_start = self.ctrl.q
         current = self.ctrl.site_pose()
-        res = self.ik.solve(commanded, q_start, max_iters=self.ik_iterations)
+        res = self.ik.solve(self._ik_target(commanded), q_start, max_iters=self.ik_iterations)
         status = self._failure_status(commanded, res)
         if status != "ok":
             self._restore_valid()
@@ -393,6 +395,16 @@ class IiwaBackend:
         if not isinstance(pose, ProbePose):
             raise PoseError(f"the iiwa backend needs a ProbePose, got {type(pose).__name__}")
         return pose
+
+    def _ik_target(self, pose: ProbePose) -> ProbePose:
+        """Where the face centre rests when the tip sphere touches the skin at the commanded point.
+
+        A sphere of radius r whose lowest point (along z_P) is the face centre touches the
+        tangent plane with normal n when the centre sits ``r (1 + <z_P, n>)`` above it.
+        """
+        n = self.fast.normal(float(pose.position[0]), float(pose.position[1]))
+        lift = self.tip_radius * (1.0 + float(pose.z_axis @ n))
+        return pose.with_position(pose.position + lift * n) if lift > 0 else pose
 
     def _failure_status(self, target: ProbePose, res) -> str:
         wrist = target.position - FACE_TO_WRIST * target.z_axis
@@ -430,15 +442,32 @@ class IiwaBackend:
                 run = 0
         return self._unstable(), longest * ch * m.opt.timestep
 
+    def _normal_joint_direction(self, q: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """``J(q)^+ [n; 0]``: the joint motion that moves the probe face along ``n`` without rotating it."""
+        m, d = self.model, self._check_data
+        d.qpos[self.ctrl.qadr] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        jac = np.zeros((6, m.nv))
+        mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self.ctrl.site)
+        jac = jac[:, self.ctrl.vadr]
+        return np.linalg.pinv(jac) @ np.r_[n, 0.0, 0.0, 0.0]
+
     def _trajectory(self, start: ProbePose, goal: ProbePose, qa: np.ndarray, qb: np.ndarray) -> tuple[bool, float]:
         """Minimum-jerk joint and Cartesian references from ``start`` to ``goal``, then settle.
 
         ``s(t)`` is the minimum-jerk profile over ``T`` (from the step size). References,
-        refreshed every ``ref_every`` steps: ``q_ref = q_a + s dq``, ``qdot_ref = s' dq / T``,
-        feedforward ``M(q) s'' dq / T^2``; the skin point ``p(s)`` on the straight line
-        between the two positions with ``z = surface(x, y)``, the surface frame
-        interpolated (nlerp) between the two ends, and the orientation
-        ``R_a exp(s w)`` with ``w = log(R_a^T R_b)``.
+        refreshed every ``ref_every`` steps:
+
+        * joints: ``q_ref = q_a + s dq + e_n J^+ n``, ``qdot_ref = s' dq / T``, feedforward
+          ``M(q) s'' dq / T^2``. The last term of ``q_ref`` lets the joint reference float
+          with the probe along the skin normal ``n`` (``e_n = <n, x - x_ref>``, ``x_ref``
+          the face centre on the path): the stiff joint servo holds the tangents and the
+          orientation, the normal is force controlled (hybrid position/force control), so
+          the contact force does not depend on the height field's 0.1 mm facets;
+        * Cartesian: the skin point ``p(s)`` on the straight line between the positions with
+          ``z = surface(x, y)``, the surface frame interpolated (nlerp) between the two ends,
+          the orientation ``R_a exp(s w)`` with ``w = log(R_a^T R_b)``.
         """
         m, d, ctrl, ch = self.model, self.data, self.ctrl, self.chunk
         dt = m.opt.timestep
@@ -447,28 +476,48 @@ class IiwaBackend:
         frac = max(dist / 5e-3, angle / np.deg2rad(5.0), 1e-6)
         duration = max(self.min_move_time, self.move_time * np.sqrt(min(frac, 4.0)))
         every = self.ref_every
-        n = max(every, int(round(duration / dt / every)) * every)
-        duration = n * dt
+        n_move = max(every, int(round(duration / dt / every)) * every)
+        n_settle = int(round(self.settle_time / dt / every)) * every
+        n_extra = int(round(self.max_settle_time / dt / every)) * every
+        duration = n_move * dt
         w = rotvec(start.rotation.T @ goal.rotation)
         qa_quat = mat2quat(start.rotation)
-        f0 = mat2quat(self.fast.frame(float(start.position[0]), float(start.position[1]))[1])
-        f1 = mat2quat(self.fast.frame(float(goal.position[0]), float(goal.position[1]))[1])
+        goal_quat = mat2quat(goal.rotation)
+        p0, frame0 = self.fast.frame(float(start.position[0]), float(start.position[1]))
+        p1, frame1 = self.fast.frame(float(goal.position[0]), float(goal.position[1]))
+        f0, f1 = mat2quat(frame0), mat2quat(frame1)
         if f0 @ f1 < 0:
             f1 = -f1
+        normal = frame1[:, 2]
+        lift0 = self.tip_radius * (1.0 + float(start.z_axis @ frame0[:, 2]))
+        lift1 = self.tip_radius * (1.0 + float(goal.z_axis @ normal))
+        dq_n = self._normal_joint_direction(qb, normal)
         dq = qb - qa
         dp = goal.position - start.position
         quat = np.empty(4)
+        site_pos = d.site_xpos[ctrl.site]
         touch = ctrl.touch
         run = longest = 0
-        for k in range(0, n, every):
-            s, sd, sdd = min_jerk((k + 0.5 * every) / n)
-            p = start.position + s * dp
-            p[2] = self.fast.height(p[0], p[1])
-            fq = f0 + s * (f1 - f0)
-            quat[:] = qa_quat
-            mujoco.mju_quatIntegrate(quat, w, s)
-            ctrl.set_reference_fast(p, fq / np.sqrt(fq @ fq), quat)
-            ctrl.set_joint_reference(qa + s * dq, (sd / duration) * dq, (sdd / duration**2) * dq)
+        k = 0
+        vadr = ctrl.vadr
+        while k < n_move + n_settle + n_extra:
+            if k < n_move:
+                s, sd, sdd = min_jerk((k + 0.5 * every) / n_move)
+                p = start.position + s * dp
+                p[2] = self.fast.height(p[0], p[1])
+                fq = f0 + s * (f1 - f0)
+                quat[:] = qa_quat
+                mujoco.mju_quatIntegrate(quat, w, s)
+                ctrl.set_reference_fast(p, fq / np.sqrt(fq @ fq), quat)
+                e_n = float(normal @ (site_pos - p)) - (lift0 + s * (lift1 - lift0))
+                ctrl.set_joint_reference(qa + s * dq + e_n * dq_n, (sd / duration) * dq, (sdd / duration**2) * dq)
+            else:
+                if k == n_move:
+                    ctrl.set_reference_fast(goal.position, f1 / np.sqrt(f1 @ f1), goal_quat)
+                elif k >= n_move + n_settle and np.max(np.abs(d.qvel[vadr])) < self.settle_speed:
+                    break
+                e_n = float(normal @ (site_pos - goal.position)) - lift1
+                ctrl.set_joint_reference(qb + e_n * dq_n)
             for _ in range(0, every, ch):
                 mujoco.mj_step(m, d, nstep=ch)
                 if d.sensordata[touch] <= 0.0:
@@ -476,18 +525,11 @@ class IiwaBackend:
                     longest = max(longest, run)
                 else:
                     run = 0
-        if self._unstable():
-            return True, longest * ch * dt
-        ctrl.set_target(goal.position, goal.rotation)
-        ctrl.set_joint_reference(qb)
-        unstable, lost = self._run(int(round(self.settle_time / dt)))
-        extra = 0.0
-        while not unstable and extra < self.max_settle_time and np.max(np.abs(d.qvel[ctrl.vadr])) > self.settle_speed:
-            unstable, more = self._run(10 * ch)
-            lost, extra = max(lost, more), extra + 10 * ch * dt
-        return unstable, max(longest * ch * dt, lost)
+            k += every
+        return self._unstable(), longest * ch * dt
 
     def _result(self, commanded: ProbePose, status: str, res, lost: float) -> MoveResult:
+        mujoco.mj_forward(self.model, self.data)  # site pose, contacts and sensors of the final qpos
         achieved = self.ctrl.site_pose()
         dp = achieved.position - commanded.position
         n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))

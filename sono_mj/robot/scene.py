@@ -59,6 +59,9 @@ class SceneOptions:
         timestep: physics step (s).
         hfield_resolution: grid spacing of the patient height field (m).
         hfield_base: thickness of the height field's solid base (m).
+        hfield_padding: the height field extends this far (m) beyond the volume on every
+            side, continuing the surface as ``SurfaceMap.height`` does (edge values), so the
+            probe finds skin wherever the task can take it before it leaves the patient.
         contact_solref: (time constant s, damping ratio) of the tip-skin contact.
         contact_solimp: MuJoCo solimp of the tip-skin contact.
         k_tangential: Cartesian stiffness along the skin tangents (N/m).
@@ -79,13 +82,14 @@ class SceneOptions:
     hfield_base: float = 0.03
     contact_solref: tuple[float, float] = (0.004, 1.0)
     contact_solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
-    k_tangential: float = 2000.0
+    k_tangential: float = 4000.0
     k_normal: float = 50.0
     press_force: float = 5.0
-    k_rotation: float = 200.0
+    k_rotation: float = 300.0
     damping_ratio: float = 0.5
-    k_joint: float = 300.0
-    d_joint: float = 20.0
+    k_joint: float = 60.0
+    d_joint: float = 8.0
+    hfield_padding: float = 0.06
     effective_mass: float = 3.0
     effective_inertia: float = 0.02
     offscreen: tuple[int, int] = (1280, 960)
@@ -169,7 +173,14 @@ def build_scene(
             body.gravcomp = 1.0
 
     # -- patient height field
-    xs, ys, z = surface.heightmap(resolution=opt.hfield_resolution)
+    xs, ys, _ = surface.heightmap(resolution=opt.hfield_resolution)
+    if opt.hfield_padding > 0:
+        dx, dy = xs[1] - xs[0], ys[1] - ys[0]
+        px, py = int(np.ceil(opt.hfield_padding / dx)), int(np.ceil(opt.hfield_padding / dy))
+        xs = xs[0] + dx * np.arange(-px, len(xs) + px)
+        ys = ys[0] + dy * np.arange(-py, len(ys) + py)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    z = np.asarray(surface.height(gx, gy))
     zmin, zmax = float(z.min()), float(z.max())
     sz = max(zmax - zmin, 1e-4)
     hf = spec.add_hfield()
@@ -181,7 +192,7 @@ def build_scene(
     world.add_geom(
         name="patient", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="patient", pos=[cx, cy, zmin],
         rgba=[0.86, 0.68, 0.58, 0.75], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
-        solref=list(opt.contact_solref), solimp=list(opt.contact_solimp),
+        solref=list(opt.contact_solref), solimp=list(opt.contact_solimp), priority=2,
     )
     # -- bed and a visual torso around the scanned patch (the patient lies prone along y)
     bed_top = zmin - opt.hfield_base - 0.12

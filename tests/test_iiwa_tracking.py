@@ -1,0 +1,159 @@
+"""IK-tracked poses match the commanded actions (the issue's "How good" list).
+
+On two volumes (the real PLUS phantom and an analytic curved back), from random starts in
+the task's start region, every one of the 10 actions at every step size 5..1 mm / deg:
+the settled probe is within 0.5 mm (tangential) and 0.5 deg of the commanded pose, its
+face within 1 mm of the commanded skin point along the normal, pressing 5 +- 1 N, no
+joint outside its range and no contact loss longer than a few milliseconds. The achieved
+pose is checked against the numpy DH chain (independent of MuJoCo's kinematics) and the
+force against MuJoCo's contact solution (independent of the touch sensor).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+import sono_mj
+from sono_mj.backends import make_backend
+from sono_mj.pose import ProbePose, orientation_error
+from sono_mj.robot.kinematics import JOINT_LIMITS, forward_kinematics
+from sono_mj.task import apply_action
+from tests.test_iiwa_kinematics import curved_back
+
+PLUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
+TOOL = np.eye(4)
+TOOL[2, 3] = 0.160  # flange -> probe face (assets/c5_1b_probe.xml)
+LOST_MS = 4.0  # "no loss of contact longer than a few milliseconds"
+
+
+def load(name: str):
+    if name == "plus":
+        if not PLUS.exists():
+            pytest.skip(f"real PLUS volume not found at {PLUS}")
+        volume = sono_mj.load_volume(PLUS, up="-z")
+    else:
+        volume = curved_back()
+    return volume, sono_mj.extract_surface(volume)
+
+
+@pytest.fixture(scope="module", params=["curved-back", "plus"])
+def scene(request):
+    volume, surface = load(request.param)
+    backend = make_backend("iiwa")
+    backend.load(volume, surface)
+    yield volume, surface, backend
+    backend.close()
+
+
+def random_start(volume, surface, rng) -> ProbePose:
+    lo, size = volume.lower, volume.size
+    x = lo[0] + rng.uniform(0.3, 0.7) * size[0]
+    y = lo[1] + rng.uniform(0.2, 0.8) * size[1]
+    return ProbePose.upright(np.array([x, y, surface.height(x, y)]), rng.uniform(0, 2 * np.pi))
+
+
+def tip_force(backend) -> float:
+    """Normal force on the probe tip from MuJoCo's contact solution (not the touch sensor)."""
+    m, d = backend.model, backend.data
+    tip = m.geom("probe_tip").id
+    total = 0.0
+    wrench = np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        if tip in (c.geom1, c.geom2):
+            mujoco.mj_contactForce(m, d, i, wrench)
+            total += wrench[0]
+    return total
+
+
+def check_move(backend, surface, commanded: ProbePose, result, dynamic: bool = True) -> dict:
+    assert result.status == "ok", result.info
+    achieved, info = result.achieved, result.info
+    q = info["joint_positions"]
+    assert q.shape == (7,)
+    assert np.all(np.abs(q) <= JOINT_LIMITS + 1e-6), q
+    # achieved pose = DH forward kinematics of the joints (independent reference)
+    t = forward_kinematics(q, TOOL)
+    np.testing.assert_allclose(achieved.position, backend.base_pos + t[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(achieved.rotation, t[:3, :3], atol=1e-9)
+    dp = achieved.position - commanded.position
+    n = surface.normal(commanded.position[0], commanded.position[1])
+    normal = float(dp @ n)
+    tangential = float(np.linalg.norm(dp - normal * n))
+    angle = float(np.rad2deg(orientation_error(achieved, commanded)))
+    assert tangential < 0.5e-3, f"tangential error {tangential * 1e3:.3f} mm"
+    assert abs(normal) < 1e-3, f"normal offset {normal * 1e3:.3f} mm"
+    assert angle < 0.5, f"orientation error {angle:.3f} deg"
+    assert info["ik_converged"]
+    assert info["tracking_error_mm"] == pytest.approx(np.linalg.norm(dp) * 1e3, abs=1e-9)
+    assert info["tracking_error_deg"] == pytest.approx(angle, abs=1e-6)
+    force = info["contact_force"]
+    if dynamic:
+        assert force == pytest.approx(5.0, abs=1.0)
+        assert tip_force(backend) == pytest.approx(force, abs=0.05)
+        assert info["contact_lost_ms"] <= LOST_MS
+    return {"tangential_mm": tangential * 1e3, "normal_mm": abs(normal) * 1e3, "deg": angle, "force_err": abs(force - 5.0)}
+
+
+def test_every_action_at_every_step_size_tracks_the_command(scene):
+    volume, surface, backend = scene
+    rng = np.random.default_rng(5)
+    worst: dict[str, float] = {}
+    moves = 0
+    for _ in range(2):  # two random starts, each runs the whole 10 x 5 grid
+        commanded = random_start(volume, surface, rng)
+        result = backend.reset(commanded, rng)
+        assert result.status == "ok"
+        assert result.info["contact_force"] == pytest.approx(5.0, abs=1.0)
+        for level in (5, 4, 3, 2, 1):
+            for action in rng.permutation(10):
+                new, violated = apply_action(commanded, int(action), level * 1e-3, np.deg2rad(level), surface)
+                assert not violated  # at most 5 x 5 deg of tilt from upright
+                result = backend.move(new)
+                for key, value in check_move(backend, surface, new, result).items():
+                    worst[key] = max(worst.get(key, 0.0), value)
+                commanded = new
+                moves += 1
+    assert moves == 100
+    print(f"\n{volume.name}: worst over {moves} moves: " + ", ".join(f"{k} {v:.3f}" for k, v in worst.items()))
+
+
+def test_tilts_up_to_30_deg_in_every_direction(scene):
+    volume, surface, backend = scene
+    rng = np.random.default_rng(7)
+    for action in (4, 5, 6, 7):  # +-theta about x_P, +-theta about y_P
+        commanded = random_start(volume, surface, rng)
+        assert backend.reset(commanded, rng).status == "ok"
+        for _ in range(6):
+            commanded, violated = apply_action(commanded, action, 5e-3, np.deg2rad(5.0), surface)
+            assert not violated
+            check_move(backend, surface, commanded, backend.move(commanded))
+        assert np.rad2deg(commanded.tilt) == pytest.approx(30.0, abs=1e-6)
+        # and slide along the skin while tilted
+        for move in (0, 2, 1, 3):
+            commanded, _ = apply_action(commanded, move, 5e-3, np.deg2rad(5.0), surface)
+            check_move(backend, surface, commanded, backend.move(commanded))
+
+
+def test_kinematic_option_realises_the_ik_solution():
+    volume, surface = load("curved-back")
+    backend = make_backend("iiwa-kinematic")
+    assert backend.name == "iiwa-kinematic" and not backend.dynamics
+    backend.load(volume, surface)
+    rng = np.random.default_rng(9)
+    commanded = random_start(volume, surface, rng)
+    backend.reset(commanded, rng)
+    for level in (5, 3, 1):
+        for action in range(10):
+            commanded, _ = apply_action(commanded, action, level * 1e-3, np.deg2rad(level), surface)
+            stats = check_move(backend, surface, commanded, backend.move(commanded), dynamic=False)
+            assert stats["tangential_mm"] < 0.05 and stats["deg"] < 0.05
+    backend.close()
