@@ -104,6 +104,19 @@ def test_plus_volume_slices_match_monai(solver, plus_images):
         assert np.abs(solver(img) - reference(img)).max() <= TOL
 
 
+def test_synthetic_cohort_images_match_monai(solver):
+    cohort = pytest.importorskip("sono_mj.cohort")
+    import sono_mj
+
+    volume = cohort.generate_volume(0, 0, voxel_mm=2.0)  # coarse voxels: fast to generate
+    goal = volume.goal
+    shifted = sono_mj.ProbePose(goal.position + np.array([0.01, 0.0, 0.0]), goal.rotation)
+    for pose in (goal, shifted):
+        img = sono_mj.sample_image(volume, pose)
+        assert img.any()
+        assert np.abs(solver(img) - reference(img)).max() <= TOL
+
+
 @pytest.mark.parametrize("value", [0, 37, 255])
 def test_constant_and_zero_images(solver, value):
     img = np.full((40, 30), value, dtype=np.uint8)
