@@ -6,6 +6,9 @@ Each iteration solves the QP (mink, daqp)::
     s.t.    q_min <= q + dq <= q_max             (ConfigurationLimit)
             |dq_i| <= v_max,i * dt               (VelocityLimit, published speeds)
 
+with ``q_min, q_max`` the published ranges narrowed by ``limit_margin`` (0.01 rad), so
+the physics never presses a joint into its (soft) limit.
+
 where ``e_f`` is the SE(3) error of the site ``probe_face`` to the target (FrameTask,
 position in m, orientation in rad) and the PostureTask keeps the redundancy (the
 7th DoF) near ``q_post`` with a small weight. ``q <- q + dq`` until the position error
@@ -36,7 +39,7 @@ class IKResult:
         position_error: ||p(q) - p*|| (m).
         orientation_error: angle of R(q)^T R* (rad).
         iterations: QP solves used.
-        at_limit: indices of joints within 1e-3 rad of their range.
+        at_limit: indices of joints within ``limit_margin + 2e-3`` rad of their range.
     """
 
     q: np.ndarray
@@ -59,16 +62,17 @@ class ProbeIK:
         damping: float = 1e-6,
         pos_tol: float = 2e-5,
         rot_tol: float = 2e-4,
+        limit_margin: float = 0.01,
     ) -> None:
         self.model = model
         self.configuration = mink.Configuration(model)
         self.frame_task = mink.FrameTask(SITE, "site", position_cost=1.0, orientation_cost=orientation_cost)
         self.posture_task = mink.PostureTask(model, cost=posture_cost)
         self.limits = [
-            mink.ConfigurationLimit(model, gain=0.95),
+            mink.ConfigurationLimit(model, gain=0.95, min_distance_from_limits=limit_margin),
             mink.VelocityLimit(model, dict(zip(JOINT_NAMES, JOINT_SPEEDS))),
         ]
-        self.dt, self.damping = dt, damping
+        self.dt, self.damping, self.limit_margin = dt, damping, limit_margin
         self.pos_tol, self.rot_tol = pos_tol, rot_tol
         self._site = model.site(SITE).id
         self._qpos_adr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
@@ -111,5 +115,6 @@ class ProbeIK:
             pos_err, rot_err = self.errors(target)
             it += 1
         qs = np.array(cfg.q[self._qpos_adr])
-        at_limit = tuple(int(i) for i in np.flatnonzero((qs <= self._range[:, 0] + 1e-3) | (qs >= self._range[:, 1] - 1e-3)))
+        near = self.limit_margin + 2e-3
+        at_limit = tuple(int(i) for i in np.flatnonzero((qs <= self._range[:, 0] + near) | (qs >= self._range[:, 1] - near)))
         return IKResult(qs, bool(pos_err < self.pos_tol and rot_err < self.rot_tol), pos_err, rot_err, it, at_limit)
