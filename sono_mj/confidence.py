@@ -209,7 +209,7 @@ class _GridSystem:
         nr = h - 2
         n = nr * w
         ids = np.arange(n).reshape(nr, w)
-        # Value vector layout (see _values): [diag (n) | vertical | horizontal | diag | anti].
+        # Value layout (built in ConfidenceMapSolver.__call__): [diag (n) | vertical | horizontal | diag | anti].
         blocks_i = [ids.ravel()]
         blocks_j = [ids.ravel()]
         blocks_i += [ids[:-1, :].ravel(), ids[:, :-1].ravel(), ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()]
@@ -234,7 +234,10 @@ class _GridSystem:
             sysm._cvx_a = _cvx_spmatrix(
                 np.ones(sysm.gather.size), row_s.astype(int).tolist(), col_s.astype(int).tolist(), (n, n)
             )
-            # spmatrix stores CCS sorted by (col, row): the same order as ours.
+            # spmatrix stores CCS sorted by (col, row), the order of ``gather``; check it once.
+            if not (np.array_equal(np.asarray(sysm._cvx_a.I, dtype=np.int64).ravel(), row_s)
+                    and np.array_equal(np.asarray(sysm._cvx_a.CCS[0], dtype=np.int64).ravel(), indptr)):
+                raise ConfidenceError(f"unexpected cvxopt storage order for the confidence system of shape {shape}")
             _cholmod.options["supernodal"] = 2
             _cholmod.options["postorder"] = True
             ident = _cvx_matrix(np.arange(n, dtype=np.int64).tolist(), tc="i")
