@@ -20,6 +20,7 @@ writes ``table.md`` and ``table.json`` (rows and every case) under ``--out``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -35,6 +36,7 @@ import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
 from eval.metrics import EpisodeMetrics, episode_metrics, summarise
 from eval.policy import EvalPolicy, load_checkpoint_policy, make_baseline, parse_checkpoint_spec
 from sono_mj.exceptions import SonoMJError
+from sono_mj.imaging import IMAGE_SHAPE, sample_image
 from sono_mj.pose import ProbePose
 from sono_mj.volume import Volume
 
@@ -96,6 +98,17 @@ def make_env(
     )
 
 
+def ssim_images(base: Any, achieved: ProbePose, goal: ProbePose) -> tuple[np.ndarray, np.ndarray]:
+    """The final and the goal image on which SSIM is measured: the environment's probe
+    geometry at the paper's 150 x 150 pixels, whatever image size the policy observes,
+    so that rows of one table are comparable."""
+    probe = base.probe
+    if tuple(probe.shape) == IMAGE_SHAPE:
+        return base.image, base.goal_image()
+    probe = dataclasses.replace(probe, shape=IMAGE_SHAPE)
+    return sample_image(base.volume, achieved, probe), sample_image(base.volume, goal, probe)
+
+
 StepCallback = Callable[[gym.Env, np.ndarray, dict[str, Any], int | None], None]
 
 
@@ -129,12 +142,14 @@ def run_episode(
             on_step(env, obs, info, action)
         if terminated or truncated:
             break
+    achieved = ProbePose.from_matrix(info["probe_pose"])
+    final_image, goal_image = ssim_images(base, achieved, goal)
     return episode_metrics(
         step_improvements=improvements,
-        achieved=ProbePose.from_matrix(info["probe_pose"]),
+        achieved=achieved,
         goal=goal,
-        final_image=base.image,
-        goal_image=base.goal_image(),
+        final_image=final_image,
+        goal_image=goal_image,
         volume_index=case.volume_index,
         volume_name=info.get("volume_name", ""),
         case=case.case,
@@ -261,6 +276,7 @@ def evaluate(
         "max_steps": max_steps,
         "termination": "test-time: step size reduced to 0, out of patient, max_steps",
         "success": "final position error < 10 mm and orientation error < 10 deg (achieved pose)",
+        "ssim_image_shape": list(IMAGE_SHAPE),
         "env_kwargs": {k: (list(v) if isinstance(v, tuple) else v) for k, v in (env_kwargs or {}).items()},
         "start_seeds": [c.seed for c in cases],
     }

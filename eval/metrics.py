@@ -9,9 +9,10 @@ Per episode (one test case):
   ``theta = 2 arccos |<q, q_g>|`` between the final *achieved* pose and the goal, through
   :func:`sono_mj.pose.pose_errors` (the one implementation of the paper's pose errors);
 * ``ssim``: structural similarity (Wang et al. 2004) between the final image and the goal
-  image, :func:`skimage.metrics.structural_similarity` with the paper's settings of the
-  original SSIM: 11 x 11 Gaussian window (sigma 1.5), population covariances, data range
-  255;
+  image, :func:`skimage.metrics.structural_similarity` with the settings of the original
+  SSIM: 11 x 11 Gaussian window (sigma 1.5), population covariances, data range 255. The
+  evaluation measures it on 150 x 150 images (the paper's size) of the environment's
+  probe, whatever size the policy observes;
 * ``success``: final error below 10 mm **and** 10 deg (strictly);
 * ``steps``: actions taken until the test-time termination.
 

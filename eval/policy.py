@@ -12,6 +12,7 @@ called before each test case, and ``act(obs, env) -> int``.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Protocol
@@ -181,17 +182,27 @@ def _env_kwargs_from_config(config: Mapping[str, Any], in_channels: int) -> dict
 
 
 def _read_run_config(path: Path, device: str) -> dict[str, Any]:
-    """The training configuration stored with a checkpoint: ``q_network.pt``'s image
-    shape / frame stack, or the ``config`` of a checkpoint's ``state.pt``."""
+    """The training configuration stored with a checkpoint: the run's ``config.json``,
+    updated by the ``config`` of a checkpoint's ``state.pt`` or ``q_network.pt``'s image
+    shape / frame stack."""
     import torch
 
     config: dict[str, Any] = {}
+    path = Path(path)
+    # the run's config.json (train.dqn writes one per run directory)
+    for folder in ([path] if path.is_dir() else []) + list(path.parents)[:3]:
+        if (folder / "config.json").is_file():
+            try:
+                config.update(json.loads((folder / "config.json").read_text()))
+            except (OSError, json.JSONDecodeError):
+                pass
+            break
     file = resolve_checkpoint_file(path)
     try:
         state = torch.load(file, map_location=device, weights_only=False)
     except Exception:  # noqa: BLE001  (unreadable extras only cost the env settings)
         return config
-    config.update(_find_config(state))
+    config.update(_find_config(state))  # the checkpoint's own copy wins
     if isinstance(state, Mapping):
         for key in ("image_shape", "frame_stack", "probe"):
             if key in state and key not in config:
@@ -216,7 +227,7 @@ def load_checkpoint_policy(path: str | Path, label: str | None = None, device: s
 
     path = Path(path)
     file = path / "q_network.pt" if path.is_dir() and (path / "q_network.pt").exists() else resolve_checkpoint_file(path)
-    config = _read_run_config(file, device)
+    config = _read_run_config(path if path.is_dir() else file, device)
     network = None
     try:
         from train.dqn import load_q_network

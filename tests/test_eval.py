@@ -133,6 +133,16 @@ def test_cli_writes_both_tables(volumes, tmp_path, monkeypatch):
     assert (tmp_path / "table.md").exists()
 
 
+def test_ssim_is_measured_on_150_by_150_images_whatever_the_observation(volumes):
+    from eval.evaluate import ssim_images
+
+    env = make_env(volumes=volumes, image_shape=(32, 32))
+    _, info = env.reset(seed=0, options={"volume_index": 0})
+    final, goal = ssim_images(env.unwrapped, ProbePose.from_matrix(info["probe_pose"]), ProbePose.from_matrix(info["goal_pose"]))
+    assert final.shape == goal.shape == (150, 150) and env.unwrapped.image.shape == (32, 32)
+    env.close()
+
+
 def test_checkpoint_spec_parsing(tmp_path):
     assert parse_checkpoint_spec("w/ conf=runs/a") == ("w/ conf", "runs/a")
     assert parse_checkpoint_spec("runs/a") == (None, "runs/a")
