@@ -298,7 +298,9 @@ class ConfidenceMapSolver:
     the mean over :func:`roi_slices` (the paper's c_t). For each new image shape the
     solver computes and caches the nested-dissection ordering, the sparsity pattern
     and the symbolic factorisation; later images of that shape only redo the weights,
-    the numeric factorisation and the solves. Not thread-safe (one solver per env).
+    the numeric factorisation and the solves. An image equal to the previous one (a
+    rejected move images the same pose again) returns the previous map without solving.
+    Not thread-safe (one solver per env).
 
     Raises:
         ConfidenceError: bad parameters, or (on call) a non-2-D, empty, non-numeric or
@@ -319,10 +321,14 @@ class ConfidenceMapSolver:
         self.mode = mode
         self.backend = "cholmod" if _HAVE_CHOLMOD else "superlu"
         self._systems: dict[tuple[int, int], _GridSystem] = {}
+        # The last image and its map: a step whose move was rejected (tilt limit) images
+        # the same pose again, and an identical image has an identical map.
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_systems"] = {}  # factorisation objects are not picklable; rebuilt lazily
+        state["_last"] = None
         return state
 
     def _system(self, shape: tuple[int, int]) -> _GridSystem:
@@ -335,6 +341,9 @@ class ConfidenceMapSolver:
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """The confidence map of ``image`` (float64, shape of ``image``, values in [0, 1])."""
         x = _validate(image)
+        last = self._last
+        if last is not None and last[0].shape == x.shape and np.array_equal(last[0], x):
+            return last[1].copy()
         h, w = x.shape
         out = np.zeros((h, w))
         out[0, :] = 1.0
@@ -367,6 +376,7 @@ class ConfidenceMapSolver:
         )
         sol = self._system((h, w)).solve(values, rhs.ravel())
         out[1:-1, :] = np.clip(sol.reshape(h - 2, w), 0.0, 1.0)
+        self._last = (x, out.copy())
         return out
 
     def roi_mean(self, image: np.ndarray) -> float:

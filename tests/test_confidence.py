@@ -214,3 +214,17 @@ def test_superlu_fallback_matches_monai():
 def test_nested_dissection_is_a_permutation(shape):
     perm = nested_dissection_order(*shape)
     assert np.array_equal(np.sort(perm), np.arange(shape[0] * shape[1]))
+
+
+def test_repeated_image_reuses_the_last_map():
+    rng = np.random.default_rng(9)
+    a = bone_like((40, 30), rng)
+    b = bone_like((40, 30), rng)
+    s = ConfidenceMapSolver()
+    ma = s(a)
+    ma_again = s(a.copy())
+    np.testing.assert_array_equal(ma, ma_again)
+    ma_again[:] = -1.0  # callers own what they get back
+    np.testing.assert_array_equal(s(a), ma)
+    assert np.abs(s(b) - reference(b)).max() <= TOL
+    assert s.roi_mean(b) == pytest.approx(float(reference(b)[roi_slices(b.shape)].mean()), abs=TOL)
