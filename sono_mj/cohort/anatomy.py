@@ -125,14 +125,14 @@ def sample_subject(seed: int, subject: int) -> SubjectParams:
         scoliosis_phase=float(rng.uniform(0, 2 * np.pi)),
         rotation_per_m=float(rng.uniform(0.3, 0.8)) * DEG / MM,
         lamina_slope=float(rng.uniform(18.0, 28.0)) * DEG,
-        lamina_half_length=float(rng.normal(10.0, 0.6)) * MM * scale,
+        lamina_half_length=float(rng.normal(9.0, 0.6)) * MM * scale,
         fat_thickness=max(5.0 * MM, fat),
         muscle_bulk=float(np.clip(rng.normal(1.0, 0.15), 0.65, 1.4)),
         bulge_offset=float(rng.uniform(30.0, 40.0)) * MM,
         fat_echo=float(rng.uniform(0.3, 0.5)),
         muscle_echo=float(rng.uniform(0.8, 1.2)),
         fat_attenuation=float(rng.uniform(0.6, 1.2)) * 1e2,  # 0.6-1.2 dB/cm
-        muscle_attenuation=float(rng.uniform(1.4, 2.2)) * 1e2,  # 1.4-2.2 dB/cm
+        muscle_attenuation=float(rng.uniform(1.8, 2.6)) * 1e2,  # 1.8-2.6 dB/cm
         per_level_jitter=jitter,
     )
 
@@ -239,8 +239,8 @@ def build_spine(p: SubjectParams) -> list[Vertebra]:
         sagittal = phi[lvl] + 1.5 * DEG * jit[2]
         rot = _rx(sagittal) @ _rz(coronal) @ _ry(axial)
         body_hd = 17.5 * MM * k
-        canal = (15.0 if lvl.startswith("L") else 14.0) * MM * k
-        lam_thick = 5.0 * MM * k
+        canal = (14.0 if lvl.startswith("L") else 13.0) * MM * k
+        lam_thick = 4.0 * MM * k
         lvl_above = LEVELS[i - 1] if i > 0 else None
         out.append(
             Vertebra(
@@ -334,6 +334,8 @@ def vertebra_surfaces(vert: Vertebra, h: float, samples: PartSamples) -> None:
     for side in (-1.0, 1.0):
         a, b = _grid(a_in, a_out, lb - lh, lb + lh, h)
         inside, drop = _rounded_plate(a, b, a_in, a_out, lb - lh, lb + lh, 2.5 * MM)
+        # the cranial rim curls down further (the "horse head" of the PSL view)
+        drop = np.maximum(drop, _edge_drop(lb + lh - b, 4.5 * MM * k))
         c = lc + (lb - b) * np.tan(sl) - LAMINA_LATERAL_SLOPE * (a - a_in) - drop
         samples.add(vert, side * a, b, np.where(inside, c, np.nan), "bone")
 
@@ -357,6 +359,13 @@ def vertebra_surfaces(vert: Vertebra, h: float, samples: PartSamples) -> None:
         a, b = _grid(iap_a - 4.5 * MM * k, iap_a + 4.5 * MM * k, lb - lh - 10.0 * MM * k, lb - lh + 6.0 * MM * k, h)
         c = _cap(a, b, iap_a, lb - lh - 2.0 * MM * k, 4.5 * MM * k, 8.0 * MM * k, lc + 3.0 * MM * k, 5.0 * MM * k)
         samples.add(vert, side * a, b, c, "bone")
+        # pars interarticularis: the bony bridge between the two processes, over the pedicle
+        p0, p1 = 12.0 * MM * k, 21.0 * MM * k
+        pb0, pb1 = lb - lh + 1.0 * MM * k, 4.0 * MM * k
+        a, b = _grid(p0, p1, pb0, pb1, h)
+        inside, drop = _rounded_plate(a, b, p0, p1, pb0, pb1, 2.5 * MM * k)
+        c = lc + 1.0 * MM * k - 0.1 * np.abs(a - 16.5 * MM * k) - drop
+        samples.add(vert, side * a, b, np.where(inside, c, np.nan), "bone")
 
     # transverse processes: cylinders from the pillar to the tip, 10-12 mm wide
     tip = _TP_TIP[lvl] * MM * k

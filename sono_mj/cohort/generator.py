@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from sono_mj.cohort import anatomy
 from sono_mj.cohort.anatomy import DEG, MM, PART_KINDS, REFLECTIVITY, SHADOW_DB, SubjectParams
@@ -24,7 +25,7 @@ from sono_mj.pose import ProbePose
 from sono_mj.volume import Volume
 
 #: Bumped whenever the generated volumes change (part of the cache key).
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 
 #: The goal: PSL over the laminae of L3 on the patient's left, 5 deg medial tilt.
 GOAL_LEVEL = "L3"
@@ -263,6 +264,14 @@ def make_scan(
     pts_w = world_from_patient(pts)
     bone_z, winner = anatomy.splat_max(pts_w, pts_w[:, 2], x0, y0, voxel, voxel, (nx, ny))
     kind = np.where(winner >= 0, kinds[np.maximum(winner, 0)], -1)
+    # close one-cell pits of the rasterised surface (ragged rims would show as streaks)
+    low = z0 - 1.0
+    closed = ndimage.grey_closing(np.where(np.isfinite(bone_z), bone_z, low), size=(3, 3))
+    filled = (closed > low) & ~np.isfinite(bone_z)
+    if filled.any():  # a filled cell takes the kind of its highest neighbour
+        kind_near = ndimage.maximum_filter(np.where(np.isfinite(bone_z), kind, -1), size=3)
+        kind = np.where(filled, kind_near, kind)
+    bone_z = np.where(closed > low, closed, -np.inf)
     has_bone = np.isfinite(bone_z)
     refl = np.zeros((nx, ny))
     shadow = np.zeros((nx, ny))
@@ -322,8 +331,6 @@ def make_scan(
     gsx, gsy = np.gradient(skin_z, voxel)
     slope = np.degrees(np.arctan(np.hypot(gsx, gsy)))
     gain = prm.gain_db - 0.4 * np.maximum(slope - 15.0, 0.0)
-    from scipy import ndimage
-
     edge = ndimage.distance_transform_edt(footprint) * voxel
     gain -= 14.0 * np.clip(1.0 - edge / (6.0 * MM), 0.0, 1.0) ** 2
     for fx, fy, rad, loss in prm.patches:

@@ -60,7 +60,7 @@ def preview_figure(
     import matplotlib.pyplot as plt
 
     probe = LinearProbe()
-    titles = ["goal: PSL", "15 mm lateral", "transverse at goal level", "volume: sagittal at goal x", "volume: transverse at goal y"]
+    titles = ["goal: PSL", "15 mm lateral", "transverse at goal level", "volume: sagittal through the target", "volume: transverse at the target"]
     fig, axes = plt.subplots(len(subjects), len(titles), figsize=(3.0 * len(titles), 3.0 * len(subjects)), squeeze=False)
     for row, subject in enumerate(subjects):
         vol = generate_volume(subject, 0, seed=seed, voxel_mm=voxel_mm)
@@ -69,7 +69,8 @@ def preview_figure(
             sample_image(vol, lateral_pose(vol, 15 * MM), probe),
             sample_image(vol, transverse_pose(vol), probe),
         ]
-        gi, gj, _ = np.rint(vol.index_from_world(vol.goal.position)).astype(int)
+        target = np.asarray(vol.metadata["goal_target_m"])
+        gi, gj, _ = np.rint(vol.index_from_world(target)).astype(int)  # slices through the lamina point
         sag = vol.data[gi, :, :].T[::-1]  # rows: z from top, columns: y
         tra = vol.data[:, gj, :].T[::-1]  # columns: x
         ext_s = [vol.lower[1] * 1e3, vol.upper[1] * 1e3, vol.lower[2] * 1e3, vol.upper[2] * 1e3]
@@ -79,10 +80,10 @@ def preview_figure(
             ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=[-40, 40, 80, 0])
             ax.set_xlabel("y_P (mm)" if col < 2 else "x (mm)", fontsize=7)
         axes[row, 3].imshow(sag[:, ::-1], cmap="gray", vmin=0, vmax=255, extent=[ext_s[1], ext_s[0], ext_s[2], ext_s[3]])
-        axes[row, 3].plot([vol.goal.position[1] * 1e3], [vol.goal.position[2] * 1e3], "r+", ms=8)
+        axes[row, 3].plot([vol.goal.position[1] * 1e3, target[1] * 1e3], [vol.goal.position[2] * 1e3, target[2] * 1e3], "r-", lw=0.8)
         axes[row, 3].set_xlabel("y (mm, cranial left)", fontsize=7)
         axes[row, 4].imshow(tra, cmap="gray", vmin=0, vmax=255, extent=ext_t)
-        axes[row, 4].plot([vol.goal.position[0] * 1e3], [vol.goal.position[2] * 1e3], "r+", ms=8)
+        axes[row, 4].plot([vol.goal.position[0] * 1e3, target[0] * 1e3], [vol.goal.position[2] * 1e3, target[2] * 1e3], "r-", lw=0.8)
         axes[row, 4].set_xlabel("x (mm, patient's left on the left)", fontsize=7)
         p = vol.metadata["subject_params"]
         axes[row, 0].set_ylabel(f"subject {subject}\nBMI {p['bmi']:.0f}, lordosis {p['lordosis_deg']:.0f} deg\ndepth (mm)", fontsize=8)
