@@ -93,7 +93,8 @@ class IiwaBackend:
         cache_size: compiled scenes kept (per volume).
         chunk: physics steps between two samples of the tip contact.
         ref_every: physics steps between two updates of the references.
-        settle_speed: settling continues while a joint moves faster than this (rad/s).
+        settle_speed: settling continues while the probe face moves faster than this (m/s)
+            or turns faster than 10 x this (rad/s).
     """
 
     name = "iiwa"
@@ -113,7 +114,7 @@ class IiwaBackend:
         cache_size: int = 4,
         chunk: int = 1,
         ref_every: int = 4,
-        settle_speed: float = 5e-3,
+        settle_speed: float = 1e-3,
     ) -> None:
         if move_time <= 0 or settle_time < 0 or max_settle_time < 0 or chunk < 1:
             raise ConfigurationError(
@@ -442,6 +443,12 @@ class IiwaBackend:
                 run = 0
         return self._unstable(), longest * ch * m.opt.timestep
 
+    def _probe_still(self) -> bool:
+        """Probe face slower than ``settle_speed`` (m/s) and ``10 settle_speed`` (rad/s)."""
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.ctrl.site, vel, 0)
+        return bool(vel[3:] @ vel[3:] < self.settle_speed**2 and vel[:3] @ vel[:3] < (10 * self.settle_speed) ** 2)
+
     def _normal_joint_direction(self, q: np.ndarray, n: np.ndarray) -> np.ndarray:
         """``J(q)^+ [n; 0]``: the joint motion that moves the probe face along ``n`` without rotating it."""
         m, d = self.model, self._check_data
@@ -499,7 +506,6 @@ class IiwaBackend:
         touch = ctrl.touch
         run = longest = 0
         k = 0
-        vadr = ctrl.vadr
         while k < n_move + n_settle + n_extra:
             if k < n_move:
                 s, sd, sdd = min_jerk((k + 0.5 * every) / n_move)
@@ -514,7 +520,7 @@ class IiwaBackend:
             else:
                 if k == n_move:
                     ctrl.set_reference_fast(goal.position, f1 / np.sqrt(f1 @ f1), goal_quat)
-                elif k >= n_move + n_settle and np.max(np.abs(d.qvel[vadr])) < self.settle_speed:
+                elif k >= n_move + n_settle and self._probe_still():
                     break
                 e_n = float(normal @ (site_pos - goal.position)) - lift1
                 ctrl.set_joint_reference(qb + e_n * dq_n)

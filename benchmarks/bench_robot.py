@@ -1,0 +1,145 @@
+"""The robot in the loop: wall time per action of ``robot="iiwa"`` beside ``robot="none"``.
+
+``run(quick)`` returns medians over random actions (the paper's 10 actions, random step
+levels 1..5 mm / deg, surface tracking, the 30 deg tilt limit) from random starts on the
+analytic curved back of the tests (1 mm voxels, 110 x 150 mm):
+
+* ``robot_action_ms_dynamic``: IK + physics move + settle + FK (the default controller);
+* ``robot_action_ms_kinematic``: IK + FK only (``robot="iiwa-kinematic"``);
+* ``robot_action_ms_none``: the exact backend, same commanded poses;
+* ``robot_ik_ms_per_target`` and ``robot_ik_iterations``: mink IK alone per commanded pose;
+* ``robot_mj_step_us``: one physics step of the scene with the probe in contact;
+* ``robot_sim_steps_per_action``: physics steps per dynamic action;
+* ``robot_load_s``: scene composition + reachability check of a new volume;
+* tracking figures of the dynamic moves (median / max tangential mm, deg, |F - 5 N|).
+
+Timings are single-threaded wall time (``OMP/MKL`` threads do not matter: MuJoCo and
+daqp run on one core). ``python -m benchmarks.bench_robot [--quick]`` prints the JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+
+
+def _volume():
+    from sono_mj.surface import extract_surface
+    from sono_mj.volume import Volume
+
+    shape, spacing, origin = (110, 150, 70), 1e-3, np.array([-0.05, 0.10, 0.02])
+    x = origin[0] + spacing * np.arange(shape[0])
+    y = origin[1] + spacing * np.arange(shape[1])
+    z = origin[2] + spacing * np.arange(shape[2])
+    xc, yc = x - x.mean(), y - y.mean()
+    skin = origin[2] + 0.055 + 0.008 * np.cos(xc / 0.045)[:, None] - 0.004 * (yc / 0.075)[None, :] ** 2
+    data = np.where(z[None, None, :] <= skin[:, :, None], 120, 0).astype(np.uint8)
+    volume = Volume(data, spacing=np.full(3, spacing), origin=origin, name="bench-back")
+    return volume, extract_surface(volume)
+
+
+def _commands(volume, surface, rng, count: int):
+    """Random starts and action sequences as (start, [commanded, ...]) episodes."""
+    from sono_mj.pose import ProbePose
+    from sono_mj.task import apply_action
+
+    episodes = []
+    per = 20
+    for _ in range(max(1, count // per)):
+        lo, size = volume.lower, volume.size
+        x, y = lo[0] + rng.uniform(0.3, 0.7) * size[0], lo[1] + rng.uniform(0.2, 0.8) * size[1]
+        start = ProbePose.upright(np.array([x, y, surface.height(x, y)]), rng.uniform(0, 2 * np.pi))
+        pose, seq = start, []
+        for _ in range(per):
+            level = int(rng.integers(1, 6))
+            new, violated = apply_action(pose, int(rng.integers(10)), level * 1e-3, np.deg2rad(level), surface)
+            if violated:
+                continue
+            seq.append(new)
+            pose = new
+        episodes.append((start, seq))
+    return episodes
+
+
+def _median_ms(times: list[float]) -> float:
+    return round(float(np.median(times)) * 1e3, 3)
+
+
+def run(quick: bool = False) -> dict:
+    from sono_mj.backends import make_backend
+
+    volume, surface = _volume()
+    rng = np.random.default_rng(0)
+    episodes = _commands(volume, surface, rng, 40 if quick else 200)
+    out: dict = {}
+
+    t0 = time.perf_counter()
+    dynamic = make_backend("iiwa")
+    dynamic.load(volume, surface)
+    out["robot_load_s"] = round(time.perf_counter() - t0, 3)
+
+    for name in ("iiwa", "iiwa-kinematic", "none"):
+        backend = dynamic if name == "iiwa" else make_backend(name)
+        if name != "iiwa":
+            backend.load(volume, surface)
+        times, tang, deg, force, steps = [], [], [], [], []
+        for start, seq in episodes:
+            backend.reset(start, rng)
+            for commanded in seq:
+                t_before = backend.data.time if name == "iiwa" else 0.0
+                t = time.perf_counter()
+                result = backend.move(commanded)
+                times.append(time.perf_counter() - t)
+                if name == "iiwa":
+                    steps.append(round((backend.data.time - t_before) / backend.model.opt.timestep))
+                    tang.append(result.info["tangential_error_mm"])
+                    deg.append(result.info["tracking_error_deg"])
+                    force.append(abs(result.info["contact_force"] - 5.0))
+        key = {"iiwa": "dynamic", "iiwa-kinematic": "kinematic", "none": "none"}[name]
+        out[f"robot_action_ms_{key}"] = _median_ms(times)
+        if name == "iiwa":
+            out["robot_action_ms_dynamic_p90"] = round(float(np.percentile(times, 90)) * 1e3, 3)
+            out["robot_sim_steps_per_action"] = int(np.median(steps))
+            out["robot_tangential_error_mm_median"] = round(float(np.median(tang)), 4)
+            out["robot_tangential_error_mm_max"] = round(float(np.max(tang)), 4)
+            out["robot_orientation_error_deg_max"] = round(float(np.max(deg)), 4)
+            out["robot_force_error_n_max"] = round(float(np.max(force)), 4)
+            out["robot_actions"] = len(times)
+
+    # IK alone, from the settled joints of each commanded pose's predecessor
+    ik, ctrl = dynamic.ik, dynamic.ctrl
+    ik_times, iters = [], []
+    for start, seq in episodes:
+        dynamic.reset(start, rng)
+        q = ctrl.q
+        for commanded in seq:
+            t = time.perf_counter()
+            res = ik.solve(commanded, q, max_iters=dynamic.ik_iterations)
+            ik_times.append(time.perf_counter() - t)
+            iters.append(res.iterations)
+            q = res.q
+    out["robot_ik_ms_per_target"] = _median_ms(ik_times)
+    out["robot_ik_iterations"] = float(np.median(iters))
+
+    # one contact step
+    m, d = dynamic.model, dynamic.data
+    n = 500 if quick else 3000
+    t = time.perf_counter()
+    for _ in range(n):
+        mujoco.mj_step(m, d)
+    out["robot_mj_step_us"] = round((time.perf_counter() - t) / n * 1e6, 2)
+    out["robot_timestep_ms"] = m.opt.timestep * 1e3
+    for backend in (dynamic,):
+        backend.close()
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(quick="--quick" in sys.argv[1:]), indent=2))
