@@ -1,0 +1,144 @@
+"""Atomic checkpoints of a training run.
+
+A checkpoint is a directory ``<run>/checkpoints/step_<n>/`` holding ``state.pt`` (network,
+target network, optimiser, counters, RNG states, environment bookkeeping: everything but
+the replay memory) and ``replay/`` (:meth:`train.replay.ReplayMemory.save`). It is written
+under a temporary name, fsynced and renamed into place with ``os.replace``; then the text
+file ``<run>/checkpoints/latest`` is replaced (again write-to-temporary + ``os.replace``) to
+name it. A run killed at any moment therefore leaves ``latest`` naming a complete
+checkpoint; older ones beyond ``keep`` are deleted only after the switch.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from train.replay import ReplayMemory
+
+LATEST = "latest"
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see either the old or the new file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` through :func:`atomic_write_bytes`."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def rng_state() -> dict:
+    """States of the global generators (Python, NumPy, torch CPU and CUDA)."""
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    """Inverse of :func:`rng_state`."""
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(run_dir: str | Path, name: str, state: dict, replay: ReplayMemory | None, keep: int = 2) -> Path:
+    """Write checkpoint ``name`` atomically and point ``latest`` at it.
+
+    Args:
+        run_dir: the run directory.
+        name: checkpoint directory name (e.g. ``step_000001000``).
+        state: picklable state (tensors, numbers, NumPy arrays, RNG states).
+        replay: the replay memory, or None.
+        keep: complete checkpoints to keep (the newest ones).
+    Returns:
+        The checkpoint directory.
+    """
+    root = Path(run_dir) / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / name
+    tmp = root / f".tmp-{name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    with open(tmp / "state.pt", "wb") as fh:
+        torch.save(state, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    if replay is not None:
+        replay.save(tmp / "replay")
+        for f in (tmp / "replay").iterdir():
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+    _fsync_dir(tmp)
+    if final.exists():  # same name written again (e.g. a resumed run ending at the same step)
+        old = root / f".old-{name}-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+    _fsync_dir(root)
+    atomic_write_bytes(root / LATEST, name.encode())
+    complete = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    for old in complete[:-keep] if keep > 0 else []:
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint ``latest`` names, or None when the run has none."""
+    root = Path(run_dir) / "checkpoints"
+    try:
+        name = (root / LATEST).read_text().strip()
+    except FileNotFoundError:
+        return None
+    path = root / name
+    return path if (path / "state.pt").exists() else None
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[dict, ReplayMemory | None]:
+    """``(state, replay)`` of a checkpoint directory written by :func:`save_checkpoint`.
+
+    The state is our own file, so it is unpickled with ``weights_only=False`` (it holds
+    NumPy arrays and RNG states); only load checkpoints you wrote.
+    """
+    path = Path(path)
+    state = torch.load(path / "state.pt", map_location=map_location, weights_only=False)
+    replay = ReplayMemory.load(path / "replay") if (path / "replay").exists() else None
+    return state, replay

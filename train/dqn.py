@@ -1,0 +1,726 @@
+"""SonoRL's deep Q-network training (Li et al., ICRA 2021, Algorithm 1), in one file.
+
+    python -m train.dqn --robot none --setting intra --preset quick --run-dir runs/quick
+
+Read top to bottom: the configuration (every hyperparameter a named ``--flag`` whose
+default is the paper's value) and its presets, the environments and the episode
+bookkeeping, the losses, and :func:`train`, which runs
+
+1. **demonstrations**: the expert (``env.unwrapped.expert_action()``, the argmax of the
+   one-step ``delta d + delta theta``) collects ``pretrain_demos`` (100k) transitions into
+   the replay memory;
+2. **pre-training**: ``pretrain_updates`` (10k) updates at ``pretrain_lr`` (0.01) with the
+   DQfD loss (1-step TD + large-margin supervised term; the paper gives no loss), after
+   which the memory keeps the newest ``demo_init`` (5k) demonstrations and the target
+   network is set to the online one;
+3. **reinforcement learning**: epsilon-greedy interaction (0.5 -> 0.1 over 100k steps),
+   one update of batch 32 every 10 interaction steps (Adam, Huber TD loss, gamma 0.9),
+   target network every 1k training steps, the learning-rate schedule 0.01 / 1e-3 / 5e-4
+   / 1e-4 at 40k / 80k / 110k training steps, until ``iterations`` training steps
+   (160k intra-patient, 200k inter-patient);
+4. **evaluation** of the greedy policy against the random and expert policies on the
+   training volumes (test-mode termination), written to ``summary.json``.
+
+"Iterations" are read as training steps (network updates): the paper's learning-rate
+schedule runs to 110k+ training steps, which 160k interaction steps (16k updates at one
+per 10 steps) would never reach. The paper preset is therefore 1.6M interaction steps.
+
+Seeds: episode ``e`` of environment ``i`` is reset with the seed
+``SeedSequence([0, seed + i, e])`` (evaluation: ``[1, seed + i, e]``), so environment ``i``
+of a run seeded ``s`` follows the same episodes as environment 0 of a run seeded
+``s + i``, whatever the number of parallel environments, and worker processes
+(``AsyncVectorEnv``) give exactly the results of in-process ones (``--vector sync``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
+
+from train.checkpoint import atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from train.replay import ReplayMemory
+from train.schedules import epsilon_at, paper_lr_schedule
+from train.sononet import SonoNet16, count_parameters
+
+TRAIN_SEEDS, EVAL_SEEDS = 0, 1
+
+
+# ====================================================================== configuration
+def _arg(default: Any, help: str, **extra: Any) -> Any:
+    return field(default=default, metadata={"help": help, **extra})
+
+
+@dataclass
+class Config:
+    """Every knob of a run; defaults are the paper's values (DESIGN.md parameter table)."""
+
+    # -- experiment
+    preset: str = _arg("paper", "paper: the full schedule; quick: <= 30 min on 2 CPU cores; smoke: < 2 min", choices=("paper", "quick", "smoke"))
+    robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
+    setting: str = _arg("intra", "cohort split", choices=("intra", "inter"))
+    conf: bool = _arg(False, "confidence-aware reward (SonoRL w/ conf)")
+    seed: int = _arg(0, "seed of everything (environment i uses seed + i)")
+    run_dir: str | None = _arg(None, "run directory (default runs/<setting>-<robot>-<conf>-<preset>-s<seed>)", type=str)
+    device: str = _arg("auto", "torch device", choices=("auto", "cpu", "cuda"))
+    resume: bool = _arg(False, "continue the run in --run-dir from its latest checkpoint")
+    num_envs: int = _arg(1, "parallel environments (worker processes when > 1)")
+    vector: str = _arg("async", "vector env kind when num_envs > 1", choices=("async", "sync"))
+    threads: int = _arg(0, "torch CPU threads (0: torch's default)")
+    # -- environment
+    env_id: str = _arg("SonoMJ/ProbeNav-v0", "gymnasium id of the environment")
+    volumes: tuple[str, ...] | None = _arg(None, "volume files instead of the built-in cohort", type=str, nargs="+")
+    voxel_mm: float = _arg(0.5, "voxel size of the built-in cohort (mm)")
+    probe: str = _arg("linear", "probe model", choices=("linear", "convex"))
+    image_shape: tuple[int, int] = _arg((150, 150), "image rows, columns", type=int, nargs=2)
+    frame_stack: int = _arg(4, "frames stacked in a state")
+    max_steps: int = _arg(120, "episode step limit")
+    # -- network
+    width: float = _arg(1.0, "SonoNet-16 channel multiplier")
+    # -- DQN (Algorithm 1)
+    iterations: int | None = _arg(None, "training steps (network updates); default 160k intra, 200k inter", type=int)
+    train_frequency: int = _arg(10, "interaction steps per training step")
+    batch_size: int = _arg(32, "minibatch size")
+    gamma: float = _arg(0.9, "discount factor")
+    target_update_interval: int = _arg(1000, "training steps between target-network updates")
+    buffer_size: int = _arg(100_000, "replay memory capacity (frames)")
+    demo_init: int = _arg(5000, "demonstrations kept in the replay memory after pre-training")
+    learning_starts: int = _arg(0, "transitions in memory before RL updates start (0: batch size)")
+    eps_start: float = _arg(0.5, "initial exploration rate")
+    eps_end: float = _arg(0.1, "final exploration rate")
+    eps_decay_steps: int = _arg(100_000, "interaction steps of the linear epsilon decay")
+    lr_boundaries: tuple[int, ...] = _arg((40_000, 80_000, 110_000), "training steps where the learning rate changes", type=int, nargs="+")
+    lr_values: tuple[float, ...] = _arg((1e-2, 1e-3, 5e-4, 1e-4), "learning rates (one more than boundaries)", type=float, nargs="+")
+    td_loss: str = _arg("huber", "TD loss", choices=("huber", "mse"))
+    grad_clip: float = _arg(10.0, "max gradient norm (0: off)")
+    # -- demonstrations and pre-training
+    pretrain_demos: int = _arg(100_000, "expert transitions collected for pre-training")
+    pretrain_updates: int = _arg(10_000, "pre-training updates")
+    pretrain_lr: float = _arg(1e-2, "pre-training learning rate")
+    margin: float = _arg(0.8, "DQfD large-margin l(a_E, a) for a != a_E")
+    margin_weight: float = _arg(1.0, "weight of the large-margin term in pre-training")
+    # -- logging, checkpoints, evaluation
+    checkpoint_interval: int = _arg(20_000, "interaction steps (and pre-training updates x train_frequency) between checkpoints")
+    checkpoint_keep: int = _arg(2, "complete checkpoints kept")
+    log_interval: int = _arg(100, "training steps between TensorBoard loss scalars")
+    eval_episodes: int = _arg(24, "episodes per policy in the final evaluation (0: none)")
+    progress: bool = _arg(True, "tqdm progress bars")
+
+    def resolved_iterations(self) -> int:
+        if self.iterations is not None:
+            return int(self.iterations)
+        return 160_000 if self.setting == "intra" else 200_000
+
+    def default_run_dir(self) -> str:
+        return f"runs/{self.setting}-{self.robot}-{'conf' if self.conf else 'noconf'}-{self.preset}-s{self.seed}"
+
+
+#: Overrides of the reduced presets (explicit flags override these in turn).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # <= 30 min on 2 CPU cores: 64x64 images, half-width SonoNet (234k parameters), 1 mm
+    # cohort voxels, the schedule cut to 1.5k training steps (15k interaction steps).
+    "quick": dict(
+        image_shape=(64, 64), width=0.5, voxel_mm=1.0,
+        pretrain_demos=8_000, pretrain_updates=1_000, buffer_size=20_000, demo_init=2_000,
+        iterations=1_500, target_update_interval=100, eps_decay_steps=10_000,
+        lr_boundaries=(500, 1_000, 1_300), lr_values=(1e-2, 1e-3, 5e-4, 1e-4),
+        checkpoint_interval=5_000, log_interval=20, eval_episodes=24,
+    ),
+    # < 2 min on 2 CPU cores: proves the install and the whole pipeline, learns nothing.
+    "smoke": dict(
+        image_shape=(32, 32), width=0.25, voxel_mm=1.0, max_steps=30,
+        pretrain_demos=200, pretrain_updates=20, buffer_size=1_000, demo_init=100,
+        iterations=30, target_update_interval=10, eps_decay_steps=300,
+        lr_boundaries=(10, 20, 25), lr_values=(1e-2, 1e-3, 5e-4, 1e-4),
+        checkpoint_interval=150, log_interval=5, eval_episodes=2,
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """One ``--flag`` per :class:`Config` field (default None = "not given")."""
+    parser = argparse.ArgumentParser(prog="python -m train.dqn", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in fields(Config):
+        meta = dict(f.metadata)
+        name = "--" + f.name.replace("_", "-")
+        help_text = f"{meta.pop('help')} (paper: {f.default})"
+        if isinstance(f.default, bool):
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+            continue
+        if "type" not in meta:
+            meta["type"] = type(f.default[0]) if isinstance(f.default, tuple) else type(f.default)
+            if isinstance(f.default, tuple):
+                meta.setdefault("nargs", "+")
+        parser.add_argument(name, default=None, help=help_text, **meta)
+    return parser
+
+
+def resolve_config(explicit: dict[str, Any], base: dict[str, Any] | None = None) -> Config:
+    """Defaults (or ``base``, a saved config) <- preset <- explicitly given flags."""
+    explicit = {k: v for k, v in explicit.items() if v is not None}
+    values = asdict(Config()) if base is None else dict(base)
+    preset = explicit.get("preset", values.get("preset", "paper"))
+    if base is None or "preset" in explicit:
+        values.update(PRESETS[preset])
+    values.update(explicit)
+    for f in fields(Config):  # lists from argparse / JSON back to tuples
+        if isinstance(values.get(f.name), list):
+            values[f.name] = tuple(values[f.name])
+    return Config(**{k: v for k, v in values.items() if k in {f.name for f in fields(Config)}})
+
+
+# ====================================================================== environments
+def env_kwargs(cfg: Config, mode: str) -> dict[str, Any]:
+    """Keyword arguments of ``gymnasium.make(cfg.env_id, ...)``."""
+    return dict(
+        volumes=list(cfg.volumes) if cfg.volumes else None, setting=cfg.setting, split="train",
+        voxel_mm=cfg.voxel_mm, robot=cfg.robot, confidence=cfg.conf, mode=mode, probe=cfg.probe,
+        image_shape=tuple(cfg.image_shape), frame_stack=cfg.frame_stack, max_steps=cfg.max_steps,
+    )
+
+
+def _make_env(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
+    import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0 in worker processes)
+    import train.toy  # noqa: F401  (registers the test task)
+
+    return gym.make(env_id, **kwargs)
+
+
+def make_vector_env(cfg: Config, mode: str = "train", num_envs: int | None = None) -> VectorEnv:
+    """``num_envs`` environments; resets are explicit (autoreset disabled, see :class:`Rollout`)."""
+    n = cfg.num_envs if num_envs is None else num_envs
+    thunks = [partial(_make_env, cfg.env_id, env_kwargs(cfg, mode)) for _ in range(n)]
+    if n == 1 or cfg.vector == "sync":
+        return SyncVectorEnv(thunks, autoreset_mode=AutoresetMode.DISABLED)
+    return AsyncVectorEnv(thunks, autoreset_mode=AutoresetMode.DISABLED)
+
+
+def episode_seed(purpose: int, seed: int, env_index: int, episode: int) -> int:
+    """Seed of episode ``episode`` of environment ``env_index`` (see the module docstring)."""
+    return int(np.random.SeedSequence([purpose, seed + env_index, episode]).generate_state(1)[0])
+
+
+def _info_value(info: dict[str, Any], key: str, i: int, default: Any = None) -> Any:
+    if key not in info:
+        return default
+    mask = info.get("_" + key)
+    if mask is not None and not mask[i]:
+        return default
+    return info[key][i]
+
+
+class Rollout:
+    """Steps a vector environment with explicit, seeded resets, feeds a replay memory and
+    keeps per-episode statistics.
+
+    Every environment's episode is a pure function of its reset seed and its actions, so
+    the state of a rollout is the episode counters plus the actions taken since each
+    environment's last reset; :meth:`restore` rebuilds the environments from that.
+    """
+
+    def __init__(self, envs: VectorEnv, seed: int, purpose: int = TRAIN_SEEDS, replay: ReplayMemory | None = None) -> None:
+        self.envs, self.n, self.seed, self.purpose, self.replay = envs, envs.num_envs, seed, purpose, replay
+        self.episode = np.zeros(self.n, dtype=np.int64)
+        self.actions: list[list[int]] = [[] for _ in range(self.n)]
+        self.stats: list[dict[str, float]] = [{} for _ in range(self.n)]
+        self.obs: np.ndarray | None = None
+
+    def _seeds(self) -> list[int]:
+        return [episode_seed(self.purpose, self.seed, i, int(self.episode[i])) for i in range(self.n)]
+
+    def _begin(self, i: int, obs: np.ndarray, info: dict[str, Any]) -> None:
+        self.actions[i] = []
+        self.stats[i] = {
+            "return": 0.0, "length": 0, "improvement": 0.0, "conf_sum": 0.0, "conf_n": 0,
+            "start_position_error_mm": float(_info_value(info, "position_error_mm", i, 0.0)),
+            "start_orientation_error_deg": float(_info_value(info, "orientation_error_deg", i, 0.0)),
+        }
+        if self.replay is not None:
+            self.replay.start_episode(i, obs[i])
+
+    def reset(self) -> np.ndarray:
+        """Start episode 0 of every environment."""
+        obs, info = self.envs.reset(seed=self._seeds())
+        for i in range(self.n):
+            self._begin(i, obs, info)
+        self.obs = obs
+        return obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """One step of every environment; finished episodes are reset at once.
+
+        Returns the next observations (first observations of the new episodes where one
+        ended) and a summary dict per finished episode.
+        """
+        actions = np.asarray(actions, dtype=np.int64)
+        next_obs, rewards, terminated, truncated, info = self.envs.step(actions)
+        finished: list[dict[str, Any]] = []
+        for i in range(self.n):
+            a, r = int(actions[i]), float(rewards[i])
+            self.actions[i].append(a)
+            st = self.stats[i]
+            st["return"] += r
+            st["length"] += 1
+            st["improvement"] += float(_info_value(info, "delta_d", i, 0.0) or 0.0) + float(_info_value(info, "delta_theta", i, 0.0) or 0.0)
+            c = _info_value(info, "confidence", i)
+            if c is not None:
+                st["conf_sum"] += float(c)
+                st["conf_n"] += 1
+            if self.replay is not None:
+                self.replay.add(i, a, r, bool(terminated[i]), next_obs[i])
+            if terminated[i] or truncated[i]:
+                pos = float(_info_value(info, "position_error_mm", i, math.nan))
+                ori = float(_info_value(info, "orientation_error_deg", i, math.nan))
+                finished.append({
+                    "env": i, "episode": int(self.episode[i]), "return": st["return"], "length": st["length"],
+                    "position_error_mm": pos, "orientation_error_deg": ori,
+                    "start_position_error_mm": st["start_position_error_mm"],
+                    "start_orientation_error_deg": st["start_orientation_error_deg"],
+                    "success": bool(pos < 10.0 and ori < 10.0),
+                    "goal_reached": _info_value(info, "event", i) == "goal",
+                    "event": str(_info_value(info, "event", i, "")),
+                    "improvement_per_step": st["improvement"] / max(st["length"], 1),
+                    "confidence": st["conf_sum"] / st["conf_n"] if st["conf_n"] else None,
+                })
+        done = np.logical_or(terminated, truncated)
+        if done.any():
+            self.episode[done] += 1
+            next_obs, rinfo = self.envs.reset(seed=self._seeds(), options={"reset_mask": done})
+            for i in np.flatnonzero(done):
+                self._begin(int(i), next_obs, rinfo)
+        self.obs = next_obs
+        return next_obs, finished
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"episode": self.episode.copy(), "actions": [list(a) for a in self.actions],
+                "stats": copy.deepcopy(self.stats), "obs": None if self.obs is None else self.obs.copy()}
+
+    def restore(self, state: dict[str, Any]) -> bool:
+        """Rebuild the environments' current episodes by replaying their seeds and actions.
+
+        Environments with shorter histories idle on a throw-away episode until their turn,
+        so that all reach the present together. Returns whether the rebuilt observations
+        equal the saved ones (False means the environment is not deterministic).
+        """
+        self.episode = np.asarray(state["episode"], dtype=np.int64).copy()
+        history = [list(a) for a in state["actions"]]
+        lengths = [len(a) for a in history]
+        horizon = max(lengths)
+        begin = [horizon - n for n in lengths]
+        seeds = self._seeds()
+        throwaway = [episode_seed(99, self.seed, i, 0) for i in range(self.n)]
+        obs, _ = self.envs.reset(seed=[seeds[i] if begin[i] == 0 else throwaway[i] for i in range(self.n)])
+        for t in range(horizon):
+            acts = np.array([history[i][t - begin[i]] if t >= begin[i] else 0 for i in range(self.n)])
+            obs, _, term, trunc, _ = self.envs.step(acts)
+            start_now = np.array([begin[i] == t + 1 for i in range(self.n)])
+            again = start_now | term | trunc
+            if again.any():
+                obs, _ = self.envs.reset(seed=[seeds[i] if start_now[i] else throwaway[i] for i in range(self.n)],
+                                         options={"reset_mask": again})
+        self.actions = history
+        self.stats = copy.deepcopy(state["stats"])
+        self.obs = obs
+        return state["obs"] is None or bool(np.array_equal(obs, state["obs"]))
+
+
+# ====================================================================== losses
+def td_targets(target_net: torch.nn.Module, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+    """``r + gamma * (1 - terminated) * max_a' Q_target(s', a')``."""
+    with torch.no_grad():
+        return rewards + gamma * (1.0 - terminated) * target_net(next_obs).max(dim=1).values
+
+
+def td_loss(q_sa: torch.Tensor, targets: torch.Tensor, kind: str) -> torch.Tensor:
+    return F.smooth_l1_loss(q_sa, targets) if kind == "huber" else F.mse_loss(q_sa, targets)
+
+
+def large_margin_loss(q_all: torch.Tensor, expert_actions: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's supervised term ``max_a [Q(s,a) + l(a_E,a)] - Q(s,a_E)``, ``l = margin`` for ``a != a_E``."""
+    l = torch.full_like(q_all, margin)
+    l.scatter_(1, expert_actions[:, None], 0.0)
+    return ((q_all + l).max(dim=1).values - q_all.gather(1, expert_actions[:, None]).squeeze(1)).mean()
+
+
+def dqn_update(q_net: torch.nn.Module, target_net: torch.nn.Module, optimizer: torch.optim.Optimizer, replay: ReplayMemory,
+               cfg: Config, device: torch.device, lr: float, margin_weight: float = 0.0) -> dict[str, float]:
+    """One gradient step on a sampled minibatch: TD loss (+ large-margin term in pre-training)."""
+    batch = replay.sample(cfg.batch_size)
+    obs = torch.from_numpy(batch.obs).to(device)
+    next_obs = torch.from_numpy(batch.next_obs).to(device)
+    actions = torch.from_numpy(batch.actions).to(device)
+    rewards = torch.from_numpy(batch.rewards).to(device)
+    terminated = torch.from_numpy(batch.terminated).to(device)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    q_net.train()
+    q_all = q_net(obs)
+    q_sa = q_all.gather(1, actions[:, None]).squeeze(1)
+    loss_td = td_loss(q_sa, td_targets(target_net, rewards, next_obs, terminated, cfg.gamma), cfg.td_loss)
+    loss = loss_td
+    out = {"td_loss": float(loss_td.detach())}
+    if margin_weight > 0:
+        loss_margin = large_margin_loss(q_all, actions, cfg.margin)
+        loss = loss + margin_weight * loss_margin
+        out["margin_loss"] = float(loss_margin.detach())
+        out["expert_agreement"] = float((q_all.detach().argmax(1) == actions).float().mean())
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(q_net.parameters(), cfg.grad_clip)
+    optimizer.step()
+    out["loss"] = float(loss.detach())
+    out["q_mean"] = float(q_sa.detach().mean())
+    return out
+
+
+# ====================================================================== policies
+class GreedyQPolicy:
+    """``argmax_a Q(s, a)`` (batch norm in eval mode); with ``epsilon`` and ``rng``, epsilon-greedy."""
+
+    def __init__(self, q_net: torch.nn.Module, device: torch.device) -> None:
+        self.q_net, self.device = q_net, device
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        self.q_net.eval()
+        with torch.no_grad():
+            return self.q_net(torch.from_numpy(np.asarray(obs)).to(self.device)).cpu().numpy()
+
+    def __call__(self, obs: np.ndarray, env: Any = None) -> np.ndarray:
+        return self.q_values(obs).argmax(axis=1)
+
+
+def epsilon_greedy(policy: GreedyQPolicy, obs: np.ndarray, epsilon: float, rng: np.random.Generator, num_actions: int) -> np.ndarray:
+    """Random action with probability epsilon per environment, else greedy. Draws the same
+    amount of randomness every call (exact resume)."""
+    explore = rng.random(len(obs)) < epsilon
+    random_actions = rng.integers(0, num_actions, size=len(obs))
+    if explore.all():
+        return random_actions
+    return np.where(explore, random_actions, policy(obs))
+
+
+def load_q_network(path: str | Path, map_location: str | torch.device = "cpu") -> SonoNet16:
+    """The trained Q-network from a run directory, its ``q_network.pt`` or a checkpoint directory."""
+    path = Path(path)
+    if path.is_dir() and (path / "q_network.pt").exists():
+        path = path / "q_network.pt"
+    elif path.is_dir() and (path / "state.pt").exists():
+        state, _ = load_checkpoint(path, map_location)
+        net = SonoNet16(**state["net_config"])
+        net.load_state_dict(state["q_net"])
+        return net.eval()
+    elif path.is_dir():
+        ckpt = latest_checkpoint(path)
+        if ckpt is None:
+            raise FileNotFoundError(f"{path}: no q_network.pt and no checkpoint")
+        return load_q_network(ckpt, map_location)
+    blob = torch.load(path, map_location=map_location, weights_only=True)
+    net = SonoNet16(**blob["net_config"])
+    net.load_state_dict(blob["state_dict"])
+    return net.eval()
+
+
+# ====================================================================== evaluation
+def evaluate(policy: Callable[[np.ndarray, Any], np.ndarray], cfg: Config, episodes: int) -> dict[str, Any]:
+    """Run ``episodes`` test-mode episodes on the training volumes; the same start poses for
+    every policy (episode ``e`` of environment ``i`` has a fixed seed)."""
+    n = max(1, min(cfg.num_envs, episodes))
+    envs = make_vector_env(cfg, mode="test", num_envs=n)
+    try:
+        rollout = Rollout(envs, seed=cfg.seed, purpose=EVAL_SEEDS)
+        obs = rollout.reset()
+        quota = [len(range(i, episodes, n)) for i in range(n)]
+        results: list[dict[str, Any]] = []
+        while any(int(rollout.episode[i]) < quota[i] for i in range(n)):
+            obs, finished = rollout.step(policy(obs, envs))
+            results += [ep for ep in finished if ep["episode"] < quota[ep["env"]]]
+    finally:
+        envs.close()
+    results.sort(key=lambda ep: (ep["episode"], ep["env"]))
+    mean = lambda key: float(np.mean([ep[key] for ep in results]))  # noqa: E731
+    return {
+        "episodes": len(results),
+        "success_rate": mean("success"),
+        "goal_rate": mean("goal_reached"),
+        "position_error_mm": mean("position_error_mm"),
+        "orientation_error_deg": mean("orientation_error_deg"),
+        "start_position_error_mm": mean("start_position_error_mm"),
+        "start_orientation_error_deg": mean("start_orientation_error_deg"),
+        "position_improvement_mm": mean("start_position_error_mm") - mean("position_error_mm"),
+        "orientation_improvement_deg": mean("start_orientation_error_deg") - mean("orientation_error_deg"),
+        "improvement_per_step": mean("improvement_per_step"),
+        "steps": mean("length"),
+        "return": mean("return"),
+    }
+
+
+# ====================================================================== training
+class _StopFlag:
+    """SIGINT / SIGTERM ask the loop to checkpoint and stop at the next safe point."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> "_StopFlag":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread
+                pass
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:  # second signal: give up at once
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device available")
+    return torch.device(name)
+
+
+def _progress(total: int, initial: int, desc: str, enabled: bool, unit: str = "step"):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, smoothing=0.05)
+
+
+def train(cfg: Config) -> dict[str, Any]:
+    """Run (or resume) Algorithm 1; returns the summary also written to ``summary.json``."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run_dir = Path(cfg.run_dir or cfg.default_run_dir())
+    iterations = cfg.resolved_iterations()
+    ckpt_path = latest_checkpoint(run_dir) if cfg.resume else None
+    if not cfg.resume and latest_checkpoint(run_dir) is not None:
+        raise SystemExit(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    torch.manual_seed(cfg.seed)
+    resolved = {**asdict(cfg), "run_dir": str(run_dir), "iterations": iterations, "interaction_steps": iterations * cfg.train_frequency,
+                "device_resolved": str(device), "torch": torch.__version__, "gymnasium": gym.__version__}
+    atomic_write_bytes(run_dir / "config.json", json.dumps(resolved, indent=2).encode())
+
+    # -- line 1-3 of Algorithm 1: environments, networks, memory
+    envs = make_vector_env(cfg, mode="train")
+    num_actions = int(envs.single_action_space.n)
+    q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width).to(device)
+    target_net = copy.deepcopy(q_net).eval()
+    optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.pretrain_lr)
+    replay = ReplayMemory(cfg.buffer_size, tuple(cfg.image_shape), cfg.frame_stack, cfg.num_envs, seed=cfg.seed)
+    act_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([2, cfg.seed])))
+    lr_at = paper_lr_schedule(cfg.lr_boundaries, cfg.lr_values)
+    policy = GreedyQPolicy(q_net, device)
+    c = {"phase": "demos", "demo_steps": 0, "pretrain_steps": 0, "global_step": 0, "train_steps": 0,
+         "pending_updates": 0, "transitions": 0, "episodes": 0}
+    recent: list[dict[str, Any]] = []  # last finished training episodes (progress bar)
+    rollout = Rollout(envs, seed=cfg.seed, purpose=TRAIN_SEEDS, replay=replay)
+
+    if ckpt_path is not None:
+        state, saved_replay = load_checkpoint(ckpt_path, map_location=device)
+        q_net.load_state_dict(state["q_net"])
+        target_net.load_state_dict(state["target_net"])
+        optimizer.load_state_dict(state["optimizer"])
+        c.update(state["counters"])
+        set_rng_state(state["rng"])
+        act_rng.bit_generator.state = state["act_rng"]
+        recent = state["recent"]
+        replay = saved_replay if saved_replay is not None else replay
+        rollout.replay = replay
+        if not rollout.restore(state["rollout"]):
+            print("warning: the environments did not rebuild the saved observations exactly "
+                  "(non-deterministic environment); training continues from the rebuilt ones", file=sys.stderr)
+        obs = rollout.obs
+        print(f"resumed {ckpt_path} at phase {c['phase']}, step {c['global_step']}, training step {c['train_steps']}", file=sys.stderr)
+    else:
+        obs = rollout.reset()
+    print(f"SonoNet-16 x{cfg.width}: {count_parameters(q_net):,} parameters; device {device}; run dir {run_dir}", file=sys.stderr)
+    # one event directory per phase, each with its own x axis (purged past the checkpoint on resume)
+    writers = {
+        "demo": SummaryWriter(str(run_dir / "tb" / "demo"), purge_step=c["demo_steps"] if ckpt_path else None),
+        "pretrain": SummaryWriter(str(run_dir / "tb" / "pretrain"), purge_step=c["pretrain_steps"] if ckpt_path else None),
+        "rl": SummaryWriter(str(run_dir / "tb" / "rl"), purge_step=c["global_step"] if ckpt_path else None),
+    }
+    writer = writers["rl"]
+
+    def checkpoint(name: str) -> None:
+        state = {"q_net": q_net.state_dict(), "target_net": target_net.state_dict(), "optimizer": optimizer.state_dict(),
+                 "counters": dict(c), "rng": rng_state(), "act_rng": act_rng.bit_generator.state, "recent": recent,
+                 "rollout": rollout.state_dict(), "net_config": q_net.config(), "config": resolved}
+        save_checkpoint(run_dir, name, state, replay, keep=cfg.checkpoint_keep)
+
+    def log_episodes(finished: list[dict[str, Any]], prefix: str, step: int) -> None:
+        w = writers["demo" if prefix == "demo" else "rl"]
+        for ep in finished:
+            c["episodes"] += 1
+            for key in ("return", "length", "success", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
+                w.add_scalar(f"{prefix}/{key}", float(ep[key]), step)
+            if ep["confidence"] is not None:
+                w.add_scalar(f"{prefix}/confidence", ep["confidence"], step)
+
+    with _StopFlag() as stop:
+        # -- line 1: demonstrations of the expert fill the replay memory
+        if c["phase"] == "demos":
+            from sono_mj.policies import ExpertPolicy
+
+            expert = ExpertPolicy()
+            bar = _progress(cfg.pretrain_demos, c["demo_steps"], "demonstrations", cfg.progress)
+            while c["demo_steps"] < cfg.pretrain_demos:
+                obs, finished = rollout.step(expert(obs, envs))
+                c["demo_steps"] += cfg.num_envs
+                c["transitions"] += cfg.num_envs
+                log_episodes(finished, "demo", c["demo_steps"])
+                bar.update(cfg.num_envs)
+            bar.close()
+            c["phase"] = "pretrain"
+            checkpoint(f"pretrain_{0:09d}")
+
+        # -- line 2: pre-training on the demonstrations (DQfD: TD + large margin)
+        if c["phase"] == "pretrain":
+            bar = _progress(cfg.pretrain_updates, c["pretrain_steps"], "pre-training", cfg.progress, unit="update")
+            every = max(1, cfg.checkpoint_interval // cfg.train_frequency)
+            while c["pretrain_steps"] < cfg.pretrain_updates and not stop.requested:
+                out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, cfg.pretrain_lr, cfg.margin_weight)
+                c["pretrain_steps"] += 1
+                if c["pretrain_steps"] % cfg.target_update_interval == 0:
+                    target_net.load_state_dict(q_net.state_dict())
+                if c["pretrain_steps"] % cfg.log_interval == 0 or c["pretrain_steps"] == cfg.pretrain_updates:
+                    for key, value in out.items():
+                        writers["pretrain"].add_scalar(f"pretrain/{key}", value, c["pretrain_steps"])
+                    bar.set_postfix(loss=f"{out['loss']:.3f}", agree=f"{out.get('expert_agreement', 0):.2f}")
+                if c["pretrain_steps"] % every == 0 and c["pretrain_steps"] < cfg.pretrain_updates:
+                    checkpoint(f"pretrain_{c['pretrain_steps']:09d}")
+                bar.update(1)
+            bar.close()
+            if not stop.requested:
+                # line 3 and the paper's "replay memory initialised with 5k demonstrations"
+                replay.keep_last(cfg.demo_init)
+                c["transitions"] = min(c["transitions"], cfg.demo_init)
+                target_net.load_state_dict(q_net.state_dict())
+                c["phase"] = "rl"
+                checkpoint(f"step_{0:09d}")
+
+        # -- line 4-29: epsilon-greedy interaction, a training step every K interaction steps
+        if c["phase"] == "rl" and not stop.requested:
+            total_steps = iterations * cfg.train_frequency
+            bar = _progress(total_steps, min(c["global_step"], total_steps), "reinforcement learning", cfg.progress)
+            starts = max(cfg.learning_starts, cfg.batch_size)
+            t_last, step_last, upd_last = time.perf_counter(), c["global_step"], c["train_steps"]
+            out: dict[str, float] = {}
+            while not stop.requested:
+                # the training steps owed by the last interaction step (line 21-23), target (24-26)
+                while c["pending_updates"] > 0 and c["train_steps"] < iterations:
+                    lr = lr_at(c["train_steps"])
+                    out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, lr)
+                    c["pending_updates"] -= 1
+                    c["train_steps"] += 1
+                    if c["train_steps"] % cfg.target_update_interval == 0:
+                        target_net.load_state_dict(q_net.state_dict())
+                    if c["train_steps"] % cfg.log_interval == 0:
+                        now = time.perf_counter()
+                        dt = max(now - t_last, 1e-9)
+                        for key, value in out.items():
+                            writer.add_scalar(f"train/{key}", value, c["global_step"])
+                        writer.add_scalar("train/lr", lr, c["global_step"])
+                        writer.add_scalar("train/epsilon", epsilon_at(c["global_step"], cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps), c["global_step"])
+                        writer.add_scalar("perf/steps_per_s", (c["global_step"] - step_last) / dt, c["global_step"])
+                        writer.add_scalar("perf/updates_per_s", (c["train_steps"] - upd_last) / dt, c["global_step"])
+                        t_last, step_last, upd_last = now, c["global_step"], c["train_steps"]
+                if c["train_steps"] >= iterations:
+                    break
+                # line 12-20: act, observe, store
+                eps = epsilon_at(c["global_step"], cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps)
+                actions = epsilon_greedy(policy, obs, eps, act_rng, num_actions)
+                obs, finished = rollout.step(actions)
+                prev = c["global_step"]
+                c["global_step"] += cfg.num_envs
+                c["transitions"] += cfg.num_envs
+                log_episodes(finished, "episode", c["global_step"])
+                recent = (recent + finished)[-20:]
+                if c["transitions"] >= starts:
+                    c["pending_updates"] += c["global_step"] // cfg.train_frequency - prev // cfg.train_frequency
+                if c["global_step"] // cfg.checkpoint_interval > prev // cfg.checkpoint_interval:
+                    checkpoint(f"step_{c['global_step']:09d}")
+                bar.update(cfg.num_envs)
+                if finished or c["global_step"] % 50 < cfg.num_envs:
+                    succ = np.mean([ep["success"] for ep in recent]) if recent else float("nan")
+                    bar.set_postfix(eps=f"{eps:.2f}", loss=f"{out.get('loss', float('nan')):.3f}", succ=f"{succ:.2f}", upd=c["train_steps"])
+            bar.close()
+
+        # final checkpoint (also when stopped by a signal)
+        checkpoint(f"step_{c['global_step']:09d}" if c["phase"] == "rl" else f"{c['phase']}_{c['pretrain_steps']:09d}")
+    envs.close()
+    stopped = stop.requested or c["train_steps"] < iterations
+    summary: dict[str, Any] = {"run_dir": str(run_dir), "counters": dict(c), "stopped_early": stopped}
+    if not stopped:
+        atomic_torch_save({"net_config": q_net.config(), "state_dict": q_net.state_dict(),
+                           "image_shape": list(cfg.image_shape), "frame_stack": cfg.frame_stack}, run_dir / "q_network.pt")
+        if cfg.eval_episodes > 0:
+            from sono_mj.policies import ExpertPolicy, RandomPolicy
+
+            t0 = time.perf_counter()
+            summary["eval"] = {
+                "greedy": evaluate(GreedyQPolicy(q_net, device), cfg, cfg.eval_episodes),
+                "random": evaluate(RandomPolicy(num_actions, seed=cfg.seed), cfg, cfg.eval_episodes),
+                "expert": evaluate(ExpertPolicy(), cfg, cfg.eval_episodes),
+            }
+            summary["eval_seconds"] = time.perf_counter() - t0
+            for name, res in summary["eval"].items():
+                for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
+                    writer.add_scalar(f"eval_{name}/{key}", res[key], c["global_step"])
+        atomic_write_bytes(run_dir / "summary.json", json.dumps(summary, indent=2).encode())
+    for w in writers.values():
+        w.close()
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = vars(build_parser().parse_args(argv))
+    explicit = {k: v for k, v in args.items() if v is not None}
+    base = None
+    if explicit.get("resume"):
+        run_dir = Path(explicit.get("run_dir") or resolve_config(explicit).default_run_dir())
+        saved = run_dir / "config.json"
+        if saved.exists():
+            base = json.loads(saved.read_text())
+            explicit["run_dir"] = str(run_dir)
+    cfg = resolve_config(explicit, base)
+    summary = train(cfg)
+    print(json.dumps(summary.get("eval", summary["counters"]), indent=2))
+    return 130 if summary["stopped_early"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
