@@ -136,6 +136,8 @@ class IiwaBackend:
         self._cache: OrderedDict[tuple, _Scene] = OrderedDict()
         self._cache_size = int(cache_size)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        #: free camera: distance (m), azimuth offset from the image-plane normal (deg), elevation (deg)
+        self.camera_view = (0.9, 30.0, -22.0)
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self.surface: SurfaceMap | None = None
@@ -570,18 +572,29 @@ class IiwaBackend:
             offw, offh = self.options.offscreen
             if width > offw or height > offh:
                 raise ConfigurationError(f"render size {width}x{height} exceeds the offscreen buffer {offw}x{offh}")
-            self._renderers[key] = mujoco.Renderer(self.model, height=int(height), width=int(width))
+            try:
+                self._renderers[key] = mujoco.Renderer(self.model, height=int(height), width=int(width))
+            except Exception as err:  # noqa: BLE001 - MuJoCo raises FatalError or RuntimeError
+                raise ConfigurationError(
+                    f"offscreen rendering failed ({err}); without a display set MUJOCO_GL=egl (or osmesa, "
+                    f"apt-get install libosmesa6) before mujoco is first imported, now {os.environ.get('MUJOCO_GL')!r}"
+                ) from None
         renderer = self._renderers[key]
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        probe = self.ctrl.site_pose().position
-        cam.lookat[:] = 0.6 * probe + 0.4 * (self.base_pos + np.array([0.0, 0.0, 0.45]))
-        cam.distance, cam.azimuth, cam.elevation = 1.5, 60.0, -25.0
+        pose = self.ctrl.site_pose()
+        cam.lookat[:] = 0.75 * pose.position + 0.25 * (self.base_pos + np.array([0.0, 0.0, 0.45]))
+        # look across the image plane (along +-x_P, from the side away from the robot), 30 deg off
+        toward_robot = self.base_pos[:2] - pose.position[:2]
+        view = pose.x_axis[:2] if pose.x_axis[:2] @ toward_robot < 0 else -pose.x_axis[:2]
+        distance, azimuth_offset, elevation = self.camera_view
+        cam.distance, cam.elevation = distance, elevation
+        cam.azimuth = float(np.rad2deg(np.arctan2(view[1], view[0]))) + azimuth_offset
         renderer.update_scene(self.data, camera=cam)
         scene = renderer.scene
-        self._add_plane(scene, self.ctrl.site_pose(), (0.1, 0.8, 1.0, 0.55))
+        self._add_plane(scene, self.ctrl.site_pose(), (0.0, 0.55, 1.0, 0.8))
         if goal is not None:
-            self._add_plane(scene, goal, (0.1, 1.0, 0.2, 0.45))
+            self._add_plane(scene, goal, (0.1, 0.95, 0.2, 0.6))
         if commanded is not None:
             self._add_marker(scene, commanded.position, (1.0, 0.2, 0.8, 0.9))
         return renderer.render().copy()

@@ -3,7 +3,7 @@
 The scene for one volume is::
 
     world
-    |-- bed (box) and a visual torso under the scanned patch
+    |-- bed (box) under the scanned patch
     |-- patient: height field of ``surface.heightmap(resolution)``, placed so that its
     |            elevation at world (x, y) is the volume's skin height there
     |-- base (pose from :func:`default_base_pose`) -- iiwa link1..link7 -- flange site
@@ -137,6 +137,10 @@ def build_scene(
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.visual.global_.offwidth, spec.visual.global_.offheight = opt.offscreen
     spec.visual.quality.shadowsize = 2048
+    sky = spec.add_texture()
+    sky.name, sky.type = "sky", mujoco.mjtTexture.mjTEXTURE_SKYBOX
+    sky.builtin, sky.width, sky.height = mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, 256, 256
+    sky.rgb1, sky.rgb2 = [0.85, 0.88, 0.92], [0.35, 0.40, 0.48]
 
     # -- robot base pose and pedestal
     base = spec.body("base")
@@ -191,20 +195,14 @@ def build_scene(
     cx, cy = 0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1])
     world.add_geom(
         name="patient", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="patient", pos=[cx, cy, zmin],
-        rgba=[0.86, 0.68, 0.58, 0.75], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
+        rgba=[0.86, 0.68, 0.58, 0.4], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
         solref=list(opt.contact_solref), solimp=list(opt.contact_solimp), priority=2,
     )
-    # -- bed and a visual torso around the scanned patch (the patient lies prone along y)
+    # -- the examination bed (the patient lies prone along y)
     bed_top = zmin - opt.hfield_base - 0.12
     world.add_geom(
         name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.35, 1.0, 0.05], pos=[cx, cy + 0.25, bed_top - 0.05],
         rgba=[0.25, 0.4, 0.55, 1], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
-    )
-    torso_top = zmin - 0.002
-    world.add_geom(
-        name="torso", type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[0.18, 0.45, (torso_top - bed_top) / 2], pos=[cx, cy + 0.2, 0.5 * (torso_top + bed_top)],
-        rgba=[0.80, 0.62, 0.52, 0.45], contype=0, conaffinity=0, group=1,
     )
     world.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
