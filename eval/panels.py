@@ -308,13 +308,13 @@ class RolloutFigure:
             self.text_pose.set_color("white")
         else:
             self.text_pose.set_text(f"Δd+Δθ {view.pose_improvement:+.2f}")
-            self.text_pose.set_color(_bright(signed_colour(view.pose_improvement)))
+            self.text_pose.set_color(_bright(signed_colour(round(view.pose_improvement, 2))))
         if view.confidence_change is None:
             self.text_conf.set_text("Δc  --")
             self.text_conf.set_color("white")
         else:
             self.text_conf.set_text(f"Δc {view.confidence_change:+.3f}")
-            self.text_conf.set_color(_bright(signed_colour(view.confidence_change, tol=5e-4)))
+            self.text_conf.set_color(_bright(signed_colour(round(view.confidence_change, 3))))
         if view.confidence_map is not None:
             self.conf_image.set_data(view.confidence_map)
             self.conf_text.set_text(f"ROI mean c = {view.confidence:.3f}" if view.confidence is not None else "")

@@ -320,15 +320,17 @@ def write_gif(path: str | Path, frames: Sequence[np.ndarray], fps: float = 4.0, 
     return path
 
 
-def write_sheet(path: str | Path, frames: Sequence[np.ndarray], count: int = 6, columns: int = 3) -> Path:
-    """A PNG contact sheet of ``count`` evenly spaced frames (first and last included)."""
+def write_sheet(path: str | Path, frames: Sequence[np.ndarray], count: int = 6, columns: int = 3,
+                width: int | None = None) -> Path:
+    """A PNG contact sheet of ``count`` evenly spaced frames (first and last included),
+    each resized to ``width`` pixels (None: as given)."""
     import imageio.v3 as iio
 
     from eval.panels import contact_sheet, select_frames
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    chosen = [frames[i] for i in select_frames(count, len(frames))]
+    chosen = [frames[i] if width is None else resize_frame(frames[i], width) for i in select_frames(count, len(frames))]
     iio.imwrite(path, contact_sheet(chosen, columns=columns))
     return path
 
@@ -344,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write a GIF (default path: --out with .gif)")
     parser.add_argument("--sheet", default=None, metavar="PATH", help="also write a PNG contact sheet")
     parser.add_argument("--sheet-frames", type=int, default=6)
+    parser.add_argument("--sheet-columns", type=int, default=3)
+    parser.add_argument("--sheet-width", type=int, default=640, help="width of each frame on the sheet")
     parser.add_argument("--setting", default="intra", choices=("intra", "inter"))
     parser.add_argument("--robot", default="none", choices=("none", "iiwa", "iiwa-kinematic"))
     parser.add_argument("--scene", default="auto", choices=("auto", "matplotlib", "backend"),
@@ -382,7 +386,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     video = None if as_gif else VideoWriter(out, fps=args.fps)
     title = (f"{policy.label} | {args.setting}-patient test volume {args.volume_index} "
              f"({env.unwrapped.get_volume(args.volume_index).name}), case {args.case} | robot: {args.robot}")
-    keep_width = max(args.gif_width, args.size[0] // 2)
+    keep_width = min(args.size[0], max(args.gif_width, args.sheet_width))
     t0 = time.perf_counter()
     try:
         record = record_rollout(env, policy, case, on_frame=video, size=tuple(args.size), scene=args.scene,
@@ -399,7 +403,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         written.append(write_gif(gif_path, record.kept, fps=args.fps, every=args.gif_every, width=args.gif_width,
                                  colors=args.gif_colors))
     if args.sheet:
-        written.append(write_sheet(args.sheet, record.kept, count=args.sheet_frames))
+        written.append(write_sheet(args.sheet, record.kept, count=args.sheet_frames, columns=args.sheet_columns,
+                                   width=args.sheet_width))
     m = record.metrics
     print(
         f"{policy.label}: {m.steps} steps, final error {m.position_error_mm:.2f} mm / {m.orientation_error_deg:.2f} deg, "

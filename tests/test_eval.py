@@ -257,3 +257,14 @@ def test_render_with_the_iiwa_shows_the_mujoco_scene():
     assert last.std() > 20.0  # not blank
     assert not np.array_equal(first, last)  # the arm moved the probe
     assert np.isfinite(record.metrics.position_error_mm)
+
+
+def test_signed_colours_and_frame_selection():
+    from eval.panels import NEGATIVE, NEUTRAL, POSITIVE, contact_sheet, select_frames, signed_colour
+
+    assert signed_colour(0.3) == POSITIVE and signed_colour(-0.01) == NEGATIVE
+    assert signed_colour(0.0) == NEUTRAL and signed_colour(None) == NEUTRAL and signed_colour(float("nan")) == NEUTRAL
+    assert select_frames(6, 55) == [0, 11, 22, 32, 43, 54]
+    assert select_frames(6, 3) == [0, 1, 2] and select_frames(3, 0) == []
+    sheet = contact_sheet([np.zeros((10, 20, 3), np.uint8)] * 5, columns=2, margin=2)
+    assert sheet.shape == (3 * 10 + 4 * 2, 2 * 20 + 3 * 2, 3)
