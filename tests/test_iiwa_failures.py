@@ -14,7 +14,7 @@ from sono_mj.backends import make_backend
 from sono_mj.backends.base import MOVE_STATUSES
 from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
 from sono_mj.pose import ProbePose
-from sono_mj.robot.kinematics import JOINT_LIMITS
+from sono_mj.robot.kinematics import JOINT_LIMITS, forward_kinematics
 from sono_mj.robot.scene import SceneOptions
 from sono_mj.surface import extract_surface
 from sono_mj.task import apply_action
@@ -150,3 +150,20 @@ def test_bad_calls_raise_clear_errors(back):
         make_backend("iiwa").move(centre_pose(volume, surface))
     with pytest.raises(ConfigurationError, match="move_time"):
         make_backend("iiwa", move_time=0.0)
+
+
+def test_a_pose_that_drives_the_wrist_into_the_patient_is_a_collision(back):
+    volume, surface, backend = back
+    start = centre_pose(volume, surface)
+    backend.reset(start, np.random.default_rng(5))
+    before = backend.move(start)
+    q = backend.home + np.array([0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0])  # shoulder pitched down
+    assert backend._collides(q)
+    tool = np.eye(4)
+    tool[2, 3] = 0.160
+    t = forward_kinematics(q, tool)
+    deep = ProbePose(backend.base_pos + t[:3, 3], t[:3, :3])
+    assert deep.position[2] < surface.height(*deep.position[:2]) - 0.02  # the face deep inside
+    result = backend.move(deep)
+    assert result.status == "self_collision", result.status
+    assert_stayed(result, before.achieved, before.info["joint_positions"])

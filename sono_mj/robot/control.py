@@ -1,26 +1,28 @@
-"""Compliant probe control: a Cartesian impedance realised with native MuJoCo actuators.
+"""Compliant probe control realised with native MuJoCo actuators.
 
-Control law (all terms computed inside MuJoCo, no Python per physics step)::
+Control law (every term is a MuJoCo actuator or passive force; Python only refreshes the
+set points every few steps)::
 
-    tau = J_t^T [ K (x* - x) - D xdot ]                      Cartesian impedance at probe_face
-        + K_q (q_ik - q) - D_q qdot                          joint posture servo (weak)
+    tau = J^T [ K (x* - x) - D xdot ]                        Cartesian impedance at probe_face
+        + K_q (q_ref - q) + D_q (qdot_ref - qdot)            joint trajectory servo
+        + M(q) qddot_ref                                     inertial feedforward
         + g(q)                                               gravity compensation (body gravcomp)
 
-* translation in the *surface frame* at the commanded skin point, axes
+* Cartesian translation in the *surface frame* at the commanded skin point, axes
   ``(t1, t2, n)``: ``t1`` = world x projected on the tangent plane, ``n`` the outward
-  skin normal; stiffness ``k_t`` (2000 N/m, the paper's) along t1, t2 and ``k_n``
-  (50 N/m, the paper's) along n with the set point ``press_force / k_n`` *below* the
-  skin, so the probe presses with ``press_force`` (5 N) along -n. The contact stops it
-  at the skin; the force varies by only ``k_n`` x (indentation error), 0.05 N/mm.
-* rotation: stiffness ``k_r`` about the axes of the commanded probe frame.
-* the posture servo pulls the 7 joints towards the IK solution (it resolves the
-  redundancy; at equilibrium it agrees with the Cartesian terms because the IK
-  solution puts the probe face exactly on the commanded pose).
-
-Each actuator is a MuJoCo position actuator with a site transmission on
-``probe_face`` and a ``refsite`` on a mocap body (``surface_target``,
-``probe_target``); the joints' ``actuatorfrcrange`` clamps the summed torque of all
-actuators to the published joint torques.
+  skin normal; stiffness ``k_t`` along t1, t2 and ``k_n`` (50 N/m, the paper's) along n
+  with the set point ``press_force / k_n`` *below* the skin, so the probe presses with
+  ``press_force`` (5 N) along -n (not world z). Rotation: stiffness ``k_r`` about the
+  axes of the commanded probe frame. Each is a position actuator with a site
+  transmission on ``probe_face`` and a ``refsite`` on a mocap body (``surface_target``,
+  ``probe_target``): its length is the site's displacement (or rotation vector) in the
+  reference frame along the gear axis.
+* The joint servo (``posture<i>`` position, ``velocity<i>`` velocity and
+  ``feedforward<i>`` motor actuators of ``assets/iiwa7.xml``) tracks the IK path. The
+  backend lets its position reference float along the skin normal (hybrid
+  position/force control, see :meth:`sono_mj.backends.iiwa.IiwaBackend._trajectory`).
+* The joints' ``actuatorfrcrange`` clamps the summed torque of all actuators to the
+  published joint torques.
 
 :class:`FastSurface` evaluates ``SurfaceMap.height`` / ``.normal`` with the same
 formulas (bilinear, clamped; central differences at half the grid spacing) in plain
@@ -108,7 +110,10 @@ class ImpedanceController:
 
     # -- targets ----------------------------------------------------------------------
     def set_target(self, position: np.ndarray, rotation: np.ndarray, q_posture: np.ndarray | None = None) -> None:
-        """Commanded probe pose: skin frame at ``position[:2]`` and the orientation ``rotation``."""
+        """Commanded probe pose: skin frame at ``position[:2]`` and the orientation ``rotation``.
+
+        Also re-arms the press: ``ctrl`` of the normal axis = ``-press_force / k_n``.
+        """
         p, frame = self.surface.frame(float(position[0]), float(position[1]))
         p[2] = position[2]
         d = self.data
