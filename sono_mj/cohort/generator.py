@@ -25,7 +25,7 @@ from sono_mj.pose import ProbePose
 from sono_mj.volume import Volume
 
 #: Bumped whenever the generated volumes change (part of the cache key).
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 
 #: The goal: PSL over the laminae of L3 on the patient's left, 5 deg medial tilt.
 GOAL_LEVEL = "L3"
@@ -350,6 +350,7 @@ def make_scan(
         bone_amp=bone_amp,
         shadow_db=shadow,
         dura_z=dura_z,
+        lf_z=lf_z,
         lines=lines,
         gain_db=gain,
         footprint=footprint,

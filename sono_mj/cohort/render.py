@@ -43,9 +43,10 @@ DERMIS_ECHO = 2.6
 FASCIA_ECHO = 4.0
 SUPERFICIAL_FASCIA_ECHO = 1.3
 SEPTUM_ECHO = 1.8
-LF_ECHO = 2.8
-DURA_ECHO = 2.2
+LF_ECHO = 5.5
+DURA_ECHO = 4.0
 CSF_ECHO = 0.07
+EPIDURAL_ECHO = 0.45
 BONE_DIFFUSE = 2.5
 BONE_COHERENT = 55.0
 MUSCLE_STRIATION = 1.6
@@ -78,6 +79,7 @@ class RenderInputs:
     bone_amp: np.ndarray  # (nx, ny) coherent echo amplitude (reflectivity x incidence)
     shadow_db: np.ndarray  # (nx, ny) shadow depth under the bone
     dura_z: np.ndarray  # (nx, ny) world z of the posterior dura, NaN where none
+    lf_z: np.ndarray  # (nx, ny) world z of the ligamentum flavum, NaN where none
     lines: list[Lines]
     gain_db: np.ndarray  # (nx, ny)
     footprint: np.ndarray  # (nx, ny) bool
@@ -300,6 +302,19 @@ def render(inp: RenderInputs, slab: int = 16) -> np.ndarray:
                 mask = (kz[None, None, :] > lo[:, :, None]) & (kz[None, None, :] < hi[:, :, None])
                 sub = T[i0:i1, :, kmin:kmax]
                 sub[mask] = CSF_ECHO
+            # epidural fat between the flavum and the dura
+            lf = inp.lf_z[i0:i1, sl]
+            both = canal[i0:i1] & np.isfinite(lf)
+            if both.any():
+                lo = np.where(both, dk + 1.0, np.inf)
+                hi = np.where(both, (lf - inp.z0) / dz - 1.0, -np.inf)
+                kmin = int(max(0, np.floor(np.min(lo))))
+                kmax = int(min(nz, np.ceil(np.max(hi)) + 1))
+                if kmax > kmin:
+                    kz = kk[kmin:kmax]
+                    mask = (kz[None, None, :] > lo[:, :, None]) & (kz[None, None, :] < hi[:, :, None])
+                    sub = T[i0:i1, :, kmin:kmax]
+                    sub[mask] = EPIDURAL_ECHO
 
         # bone: diffuse echo in T, coherent echo B
         has_bone = np.isfinite(bk)
