@@ -25,7 +25,7 @@ from sono_mj.pose import ProbePose
 from sono_mj.volume import Volume
 
 #: Bumped whenever the generated volumes change (part of the cache key).
-GENERATOR_VERSION = "3"
+GENERATOR_VERSION = "4"
 
 #: The goal: PSL over the laminae of L3 on the patient's left, 5 deg medial tilt.
 GOAL_LEVEL = "L3"
@@ -333,11 +333,12 @@ def make_scan(
     gain = prm.gain_db - 0.4 * np.maximum(slope - 15.0, 0.0)
     edge = ndimage.distance_transform_edt(footprint) * voxel
     gain -= 14.0 * np.clip(1.0 - edge / (6.0 * MM), 0.0, 1.0) ** 2
+    goal, target = psl_goal(spine, skin_height, world_from_patient, level=level, side=side)
     for fx, fy, rad, loss in prm.patches:
         px, py = xs[0] + fx * (xs[-1] - xs[0]), ys[0] + fy * (ys[-1] - ys[0])
+        if np.hypot(px - goal.position[0], py - goal.position[1]) < 3.0 * rad + 0.02:
+            continue  # the expert's goal image was acquired with good coupling
         gain -= loss * np.exp(-((X - px) ** 2 + (Y - py) ** 2) / (2 * rad**2))
-
-    goal, target = psl_goal(spine, skin_height, world_from_patient, level=level, side=side)
     inputs = RenderInputs(
         shape=(nx, ny, nz),
         voxel=voxel,
