@@ -90,6 +90,7 @@ class SubjectParams:
     fat_attenuation: float  # dB/m two-way net (after TGC)
     muscle_attenuation: float
     per_level_jitter: dict[str, np.ndarray] = field(default_factory=dict)  # level -> (3,) rad
+    depth_factor: float = 1.0  # individual factor on the soft-tissue depth over the spine
 
     def to_dict(self) -> dict:
         """JSON-friendly summary (mm, deg) for the volume metadata."""
@@ -103,6 +104,7 @@ class SubjectParams:
             "lamina_slope_deg": round(self.lamina_slope / DEG, 2),
             "fat_mm": round(self.fat_thickness / MM, 2),
             "muscle_bulk": round(self.muscle_bulk, 3),
+            "depth_factor": round(self.depth_factor, 3),
         }
 
 
@@ -134,6 +136,7 @@ def sample_subject(seed: int, subject: int) -> SubjectParams:
         fat_attenuation=float(rng.uniform(0.6, 1.2)) * 1e2,  # 0.6-1.2 dB/cm
         muscle_attenuation=float(rng.uniform(1.8, 2.6)) * 1e2,  # 1.8-2.6 dB/cm
         per_level_jitter=jitter,
+        depth_factor=float(np.clip(rng.normal(1.0, 0.07), 0.85, 1.18)),
     )
 
 
@@ -500,7 +503,7 @@ def tip_positions(spine: list[Vertebra]) -> dict[str, np.ndarray]:
 def build_skin(p: SubjectParams, spine: list[Vertebra]) -> Skin:
     """The skin of subject ``p`` over its spine."""
     tips = tip_positions(spine)
-    depth_scale = 1.0 + 0.65 * (p.bmi - 27.0) / 30.0  # +0.65 mm per BMI unit at ~30 mm depth
+    depth_scale = (1.0 + 0.65 * (p.bmi - 27.0) / 30.0) * p.depth_factor  # +0.65 mm per BMI unit at ~30 mm
     v = np.array([tips[lvl][1] for lvl in LEVELS])
     w = np.array([tips[lvl][2] + TIP_DEPTH[lvl] * MM * depth_scale for lvl in LEVELS])
     u = np.array([tips[lvl][0] for lvl in LEVELS])

@@ -25,7 +25,7 @@ from sono_mj.pose import ProbePose
 from sono_mj.volume import Volume
 
 #: Bumped whenever the generated volumes change (part of the cache key).
-GENERATOR_VERSION = "4"
+GENERATOR_VERSION = "5"
 
 #: The goal: PSL over the laminae of L3 on the patient's left, 5 deg medial tilt.
 GOAL_LEVEL = "L3"
