@@ -12,6 +12,7 @@ The goal is the paramedian sagittal lamina view (PSL) of ``GOAL_LEVEL`` on ``GOA
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,8 +155,8 @@ def _minmod_gradient(h: np.ndarray, spacing: float, axis: int) -> np.ndarray:
 
 def psl_goal(
     spine: list[anatomy.Vertebra],
-    skin_height,
-    world_from_patient,
+    skin_height: Callable[[float, float], float],
+    world_from_patient: Callable[[np.ndarray], np.ndarray],
     level: str = GOAL_LEVEL,
     side: str = GOAL_SIDE,
     tilt: float = GOAL_MEDIAL_TILT,
@@ -235,7 +236,7 @@ def make_scan(
         dx, dy = x - prm.shift[0], y - prm.shift[1]
         return c * dx + s * dy, -s * dx + c * dy
 
-    def skin_height(x, y):
+    def skin_height(x: float | np.ndarray, y: float | np.ndarray) -> np.ndarray:
         u, v = patient_xy(np.asarray(x, float), np.asarray(y, float))
         return skin.height(u, v)
 
