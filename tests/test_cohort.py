@@ -218,6 +218,17 @@ def test_cache_reused_when_valid_rebuilt_when_key_changes(tmp_path, monkeypatch)
     assert other != folder and len(calls) == 41
 
 
+def test_parallel_build_gives_the_same_volumes(tmp_path):
+    serial = build_cohort(voxel_mm=CACHE_VOXEL, cache_dir=tmp_path / "a", progress=False)
+    parallel = build_cohort(voxel_mm=CACHE_VOXEL, cache_dir=tmp_path / "b", progress=False, workers=2)
+    for name in ("sub00_scan0.npz", "sub16_scan1.npz"):
+        a, b = sono_mj.load_volume(serial / name), sono_mj.load_volume(parallel / name)
+        assert np.array_equal(a.data, b.data) and np.allclose(a.goal.matrix, b.goal.matrix)
+    assert cache.is_valid(voxel_mm=CACHE_VOXEL, cache_dir=tmp_path / "b")
+    with pytest.raises(ConfigurationError, match="workers"):
+        build_cohort(voxel_mm=CACHE_VOXEL, cache_dir=tmp_path / "c", workers=-1)
+
+
 def test_load_split_returns_volumes_with_goals(tmp_path):
     vols = load_split("inter", "test", voxel_mm=CACHE_VOXEL, cache_dir=tmp_path, progress=False)
     ids = split_ids("inter", "test")

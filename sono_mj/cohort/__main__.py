@@ -1,6 +1,6 @@
 """Command line of the cohort.
 
-    python -m sono_mj.cohort build   [--seed N] [--voxel-mm 0.5] [--cache-dir DIR] [--quiet]
+    python -m sono_mj.cohort build   [--seed N] [--voxel-mm 0.5] [--cache-dir DIR] [--quiet] [--workers N]
     python -m sono_mj.cohort preview [--out docs/cohort_preview.png] [--seed N] [--voxel-mm 0.5]
                                      [--subjects 0 5 10 15]
     python -m sono_mj.cohort splits  [--seed N]
@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--voxel-mm", type=float, default=0.5, help="voxel size in mm (0.5 as the paper; 1.0/2.0 fast)")
     b.add_argument("--cache-dir", default=None, help="cache root (default: $SONO_MJ_CACHE or the user cache dir)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--workers", type=int, default=1, help="processes (0: one per CPU)")
     p = sub.add_parser("preview", help="write the preview PNG")
     p.add_argument("--out", default="docs/cohort_preview.png")
     p.add_argument("--seed", type=int, default=0)
@@ -37,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
             from sono_mj.cohort.cache import build_cohort
 
             t0 = time.perf_counter()
-            folder = build_cohort(seed=args.seed, voxel_mm=args.voxel_mm, cache_dir=args.cache_dir, progress=not args.quiet)
+            folder = build_cohort(
+                seed=args.seed, voxel_mm=args.voxel_mm, cache_dir=args.cache_dir, progress=not args.quiet, workers=args.workers
+            )
             print(f"cohort ready in {folder} ({time.perf_counter() - t0:.1f} s)")
         elif args.command == "preview":
             from sono_mj.cohort.preview import preview_figure

@@ -101,18 +101,39 @@ def is_valid(seed: int = 0, voxel_mm: float = 0.5, cache_dir: str | os.PathLike 
     return bool(manifest.get("complete")) and all(n in files and _file_ok(folder, n, files[n]) for n in names)
 
 
+def _build_one(folder: Path, subject: int, scan: int, seed: int, voxel_mm: float) -> tuple[str, dict]:
+    """Generate and write one volume atomically; returns its manifest entry."""
+    name = _file_name(subject, scan)
+    volume = generator.generate_volume(subject, scan, seed=seed, voxel_mm=voxel_mm)
+    tmp = folder / f".{name[:-4]}.{os.getpid()}.tmp.npz"
+    save_volume(volume, tmp, extra=volume.metadata)
+    os.replace(goal_path(tmp), goal_path(folder / name))
+    os.replace(tmp, folder / name)
+    return name, {
+        "subject": subject,
+        "scan": scan,
+        "size": (folder / name).stat().st_size,
+        "sidecar_size": goal_path(folder / name).stat().st_size,
+        "shape": list(volume.shape),
+    }
+
+
 def build_cohort(
     seed: int = 0,
     voxel_mm: float = 0.5,
     cache_dir: str | os.PathLike | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> Path:
     """Generate the cohort of ``seed`` at ``voxel_mm`` into the cache; returns its folder.
 
     Reuses every volume already there and intact under the same key; writes the manifest
-    after each volume, so an interrupted build resumes where it stopped.
+    after each volume, so an interrupted build resumes where it stopped. ``workers`` > 1
+    generates in that many processes (0: one per CPU); the result is the same.
     """
     key = cohort_key(seed, voxel_mm)
+    if int(workers) != workers or workers < 0:
+        raise ConfigurationError(f"workers must be a non-negative integer, got {workers!r}")
     folder = cohort_dir(seed, voxel_mm, cache_dir)
     manifest = _read_manifest(folder, key)
     files: dict = dict(manifest.get("files", {}))
@@ -126,24 +147,25 @@ def build_cohort(
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc=f"sono-mj cohort ({key['voxel_mm']:g} mm)", unit="vol")
+
+    def record(name: str, entry: dict) -> None:
+        files[name] = entry
+        _write_json_atomic(folder / MANIFEST, {"key": key, "complete": False, "files": files})
+        if bar is not None:
+            bar.update(1)
+
+    n_workers = (os.cpu_count() or 1) if workers == 0 else int(workers)
     try:
-        for subject, scan in todo:
-            name = _file_name(subject, scan)
-            volume = generator.generate_volume(subject, scan, seed=seed, voxel_mm=voxel_mm)
-            tmp = folder / f".{name[:-4]}.{os.getpid()}.tmp.npz"
-            save_volume(volume, tmp, extra=volume.metadata)
-            os.replace(goal_path(tmp), goal_path(folder / name))
-            os.replace(tmp, folder / name)
-            files[name] = {
-                "subject": subject,
-                "scan": scan,
-                "size": (folder / name).stat().st_size,
-                "sidecar_size": goal_path(folder / name).stat().st_size,
-                "shape": list(volume.shape),
-            }
-            _write_json_atomic(folder / MANIFEST, {"key": key, "complete": False, "files": files})
-            if bar is not None:
-                bar.update(1)
+        if n_workers <= 1 or len(todo) <= 1:
+            for subject, scan in todo:
+                record(*_build_one(folder, subject, scan, seed, voxel_mm))
+        else:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=min(n_workers, len(todo))) as pool:
+                futures = [pool.submit(_build_one, folder, s, k, seed, voxel_mm) for s, k in todo]
+                for future in as_completed(futures):
+                    record(*future.result())
     finally:
         if bar is not None:
             bar.close()
