@@ -54,8 +54,9 @@ from sono_mj.backends.base import MoveResult
 from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
 from sono_mj.pose import ProbePose, orientation_error, rotation_about
 from sono_mj.robot.control import FastSurface, ImpedanceController, mat2quat, min_jerk, robot_contacts, rotvec
+from sono_mj.robot.control import expmap as _expmap
 from sono_mj.robot.ik import ProbeIK
-from sono_mj.robot.kinematics import DH_D, JOINT_NAMES, SHOULDER_TO_WRIST
+from sono_mj.robot.kinematics import DH_D, JOINT_NAMES, JOINT_SPEEDS, SHOULDER_TO_WRIST
 from sono_mj.robot.scene import SceneOptions, build_scene, default_base_pose
 
 if TYPE_CHECKING:
@@ -64,6 +65,10 @@ if TYPE_CHECKING:
 
 #: Distance from the probe face to the wrist centre (joints 6/7 axes), m: probe 0.160 + d7.
 FACE_TO_WRIST = 0.160 + DH_D[6]
+#: The joint reference floats with the probe along the normal within [-FLOAT_DOWN, FLOAT_UP] (m)
+#: of the path: below it the contact force is the spring's alone; a probe lifted further
+#: (arm dynamics) is pulled back by the joint servo.
+FLOAT_DOWN, FLOAT_UP = 2e-3, 1e-4
 #: Candidate base placements (offset from the region centre along -x, height below its skin), m.
 BASE_CANDIDATES = ((0.55, 0.29), (0.50, 0.26), (0.60, 0.32), (0.45, 0.24), (0.55, 0.22))
 
@@ -95,6 +100,8 @@ class IiwaBackend:
         ref_every: physics steps between two updates of the references.
         settle_speed: settling continues while the probe face moves faster than this (m/s)
             or turns faster than 10 x this (rad/s).
+        knot_spacing: largest joint change (rad) between two IK knots of a move's path.
+        speed_fraction: peak joint speed of a move as a fraction of the published speeds.
     """
 
     name = "iiwa"
@@ -103,9 +110,9 @@ class IiwaBackend:
         self,
         dynamics: bool = True,
         scene_options: SceneOptions | None = None,
-        move_time: float = 0.3,
+        move_time: float = 0.25,
         min_move_time: float = 0.1,
-        settle_time: float = 0.12,
+        settle_time: float = 0.03,
         max_settle_time: float = 0.3,
         reset_settle_time: float = 0.2,
         ik_iterations: int = 20,
@@ -115,6 +122,8 @@ class IiwaBackend:
         chunk: int = 1,
         ref_every: int = 4,
         settle_speed: float = 1e-3,
+        knot_spacing: float = 0.1,
+        speed_fraction: float = 0.25,
     ) -> None:
         if move_time <= 0 or settle_time < 0 or max_settle_time < 0 or chunk < 1:
             raise ConfigurationError(
@@ -133,6 +142,8 @@ class IiwaBackend:
         self.chunk = int(chunk)
         self.ref_every = max(self.chunk, int(ref_every) // self.chunk * self.chunk)
         self.settle_speed = float(settle_speed)
+        self.knot_spacing = float(knot_spacing)
+        self.speed_fraction = float(speed_fraction)
         self._cache: OrderedDict[tuple, _Scene] = OrderedDict()
         self._cache_size = int(cache_size)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -376,7 +387,8 @@ class IiwaBackend:
             self.ctrl.set_joint_reference(res.q)
             mujoco.mj_kinematics(self.model, self.data)
         else:
-            unstable, lost = self._trajectory(current, commanded, q_start, res.q)
+            knots = self._joint_knots(current, commanded, q_start, res.q)
+            unstable, lost = self._trajectory(current, commanded, knots)
             if unstable:
                 self._restore_valid()
                 return self._result(commanded, "unstable", res, lost)
@@ -451,25 +463,59 @@ class IiwaBackend:
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.ctrl.site, vel, 0)
         return bool(vel[3:] @ vel[3:] < self.settle_speed**2 and vel[:3] @ vel[:3] < (10 * self.settle_speed) ** 2)
 
-    def _normal_joint_direction(self, q: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """``J(q)^+ [n; 0]``: the joint motion that moves the probe face along ``n`` without rotating it."""
+    def _site_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """6 x 7 Jacobian (linear; angular, world frame) of ``probe_face`` at ``q``."""
         m, d = self.model, self._check_data
         d.qpos[self.ctrl.qadr] = q
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         jac = np.zeros((6, m.nv))
         mujoco.mj_jacSite(m, d, jac[:3], jac[3:], self.ctrl.site)
-        jac = jac[:, self.ctrl.vadr]
-        return np.linalg.pinv(jac) @ np.r_[n, 0.0, 0.0, 0.0]
+        return jac[:, self.ctrl.vadr]
 
-    def _trajectory(self, start: ProbePose, goal: ProbePose, qa: np.ndarray, qb: np.ndarray) -> tuple[bool, float]:
+    def _damping_matrix(self, jac: np.ndarray) -> np.ndarray:
+        """Joint-space damping the references must overcome: ``J_p^T c_t J_p + J_r^T c_r J_r + D_joint``.
+
+        ``c_t``, ``c_r`` are the Cartesian actuators' damping (equal on the three axes of
+        each kind), ``D_joint`` the joints' passive damping; ``D qdot_ref`` is fed forward
+        so the damping acts on the tracking error only, not on the commanded motion.
+        """
+        m, c = self.model, self.ctrl
+        c_t = -float(m.actuator_biasprm[c.cart[0], 2])
+        c_r = -float(m.actuator_biasprm[c.cart[3], 2])
+        return c_t * jac[:3].T @ jac[:3] + c_r * jac[3:].T @ jac[3:] + np.diag(m.dof_damping[c.vadr])
+
+    def _joint_knots(self, start: ProbePose, goal: ProbePose, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+        """Joint path knots ``(K + 1, 7)`` from ``qa`` to ``qb``.
+
+        ``K = ceil(max |qb - qa| / knot_spacing)``: a move that reconfigures the arm (e.g.
+        joint 7 at its limit, the other joints take over) gets intermediate IK solutions
+        on the Cartesian path, so the linear joint interpolation keeps the probe on it.
+        """
+        count = int(np.ceil(np.max(np.abs(qb - qa)) / self.knot_spacing))
+        if count <= 1:
+            return np.stack([qa, qb])
+        knots = [qa]
+        w = rotvec(start.rotation.T @ goal.rotation)
+        for k in range(1, count):
+            s = k / count
+            p = start.position + s * (goal.position - start.position)
+            p[2] = self.fast.height(p[0], p[1])
+            pose = ProbePose(p, start.rotation @ _expmap(s * w))
+            knots.append(self.ik.solve(self._ik_target(pose), knots[-1], max_iters=self.ik_iterations).q)
+        knots.append(qb)
+        return np.stack(knots)
+
+    def _trajectory(self, start: ProbePose, goal: ProbePose, knots: np.ndarray) -> tuple[bool, float]:
         """Minimum-jerk joint and Cartesian references from ``start`` to ``goal``, then settle.
 
         ``s(t)`` is the minimum-jerk profile over ``T`` (from the step size). References,
         refreshed every ``ref_every`` steps:
 
-        * joints: ``q_ref = q_a + s dq + e_n J^+ n``, ``qdot_ref = s' dq / T``, feedforward
-          ``M(q) s'' dq / T^2``. The last term of ``q_ref`` lets the joint reference float
+        * joints: ``q_ref = q(s) + e_n J^+ n`` with ``q(s)`` piecewise linear through the
+          knots (:meth:`_joint_knots`), ``qdot_ref = s' q'(s) / T``, feedforward
+          ``M(q) s'' q'(s) / T^2 + D s' q'(s) / T`` (inertia and the damping of
+          :meth:`_damping_matrix`). The last term of ``q_ref`` lets the joint reference float
           with the probe along the skin normal ``n`` (``e_n = <n, x - x_ref>``, ``x_ref``
           the face centre on the path): the stiff joint servo holds the tangents and the
           orientation, the normal is force controlled (hybrid position/force control), so
@@ -484,6 +530,9 @@ class IiwaBackend:
         angle = float(orientation_error(start, goal))
         frac = max(dist / 5e-3, angle / np.deg2rad(5.0), 1e-6)
         duration = max(self.min_move_time, self.move_time * np.sqrt(min(frac, 4.0)))
+        # a reconfiguring move goes slower: peak joint speed 1.875 |dq| / T <= speed_fraction v_max
+        travel = np.max(np.abs(knots[-1] - knots[0]) / JOINT_SPEEDS)
+        duration = max(duration, 1.875 * travel / self.speed_fraction)
         every = self.ref_every
         n_move = max(every, int(round(duration / dt / every)) * every)
         n_settle = int(round(self.settle_time / dt / every)) * every
@@ -500,8 +549,12 @@ class IiwaBackend:
         normal = frame1[:, 2]
         lift0 = self.tip_radius * (1.0 + float(start.z_axis @ frame0[:, 2]))
         lift1 = self.tip_radius * (1.0 + float(goal.z_axis @ normal))
-        dq_n = self._normal_joint_direction(qb, normal)
-        dq = qb - qa
+        qb = knots[-1]
+        segments = len(knots) - 1
+        jac = self._site_jacobian(qb)
+        dq_n = np.linalg.pinv(jac) @ np.r_[normal, 0.0, 0.0, 0.0]  # J^+ [n; 0]
+        slopes = segments * np.diff(knots, axis=0)  # dq/ds per segment
+        damp = self._damping_matrix(jac)
         dp = goal.position - start.position
         quat = np.empty(4)
         site_pos = d.site_xpos[ctrl.site]
@@ -517,14 +570,19 @@ class IiwaBackend:
                 quat[:] = qa_quat
                 mujoco.mju_quatIntegrate(quat, w, s)
                 ctrl.set_reference_fast(p, fq / np.sqrt(fq @ fq), quat)
-                e_n = float(normal @ (site_pos - p)) - (lift0 + s * (lift1 - lift0))
-                ctrl.set_joint_reference(qa + s * dq + e_n * dq_n, (sd / duration) * dq, (sdd / duration**2) * dq)
+                e_n = min(max(float(normal @ (site_pos - p)) - (lift0 + s * (lift1 - lift0)), -FLOAT_DOWN), FLOAT_UP)
+                i = min(int(s * segments), segments - 1)
+                slope = slopes[i]
+                q_path = knots[i] + (s * segments - i) / segments * slope
+                ctrl.set_joint_reference(
+                    q_path + e_n * dq_n, (sd / duration) * slope, (sdd / duration**2) * slope, (sd / duration) * (damp @ slope)
+                )
             else:
                 if k == n_move:
                     ctrl.set_reference_fast(goal.position, f1 / np.sqrt(f1 @ f1), goal_quat)
                 elif k >= n_move + n_settle and self._probe_still():
                     break
-                e_n = float(normal @ (site_pos - goal.position)) - lift1
+                e_n = min(max(float(normal @ (site_pos - goal.position)) - lift1, -FLOAT_DOWN), FLOAT_UP)
                 ctrl.set_joint_reference(qb + e_n * dq_n)
             for _ in range(0, every, ch):
                 mujoco.mj_step(m, d, nstep=ch)

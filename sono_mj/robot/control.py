@@ -135,8 +135,14 @@ class ImpedanceController:
         d.mocap_pos[self.mocap_probe] = position
         d.mocap_quat[self.mocap_probe] = quat
 
-    def set_joint_reference(self, q: np.ndarray, qd: np.ndarray | None = None, qdd: np.ndarray | None = None) -> None:
-        """Joint trajectory servo set points; feedforward ``M(q) qdd`` with the current mass matrix."""
+    def set_joint_reference(
+        self,
+        q: np.ndarray,
+        qd: np.ndarray | None = None,
+        qdd: np.ndarray | None = None,
+        torque: np.ndarray | None = None,
+    ) -> None:
+        """Joint trajectory servo set points; feedforward ``M(q) qdd + torque`` (current mass matrix)."""
         d = self.data
         d.ctrl[self.posture] = q
         d.ctrl[self.velocity] = 0.0 if qd is None else qd
@@ -147,7 +153,7 @@ class ImpedanceController:
             full[self.vadr] = qdd
             out = np.zeros(self.model.nv)
             mujoco.mj_mulM(self.model, d, out, full)
-            d.ctrl[self.feedforward] = out[self.vadr]
+            d.ctrl[self.feedforward] = out[self.vadr] if torque is None else out[self.vadr] + torque
 
     # -- readout ------------------------------------------------------------------------
     @property
