@@ -241,6 +241,17 @@ def test_load_split_returns_volumes_with_goals(tmp_path):
     assert np.allclose(again.goal.matrix, vols[0].goal.matrix)
 
 
+def test_prune_removes_only_other_versions(tmp_path, monkeypatch):
+    current = build_cohort(voxel_mm=CACHE_VOXEL, cache_dir=tmp_path, progress=False)
+    stale = tmp_path / "cohort-v0-seed0-4mm-0123456789"
+    stale.mkdir()
+    (stale / "manifest.json").write_text(json.dumps({"key": {"generator_version": "0"}, "files": {}}))
+    (tmp_path / "unrelated").mkdir()
+    assert cache.prune(tmp_path, dry_run=True) == [stale] and stale.exists()
+    assert cache.prune(tmp_path) == [stale]
+    assert not stale.exists() and current.exists() and (tmp_path / "unrelated").exists()
+
+
 def test_cache_root_resolution(tmp_path, monkeypatch):
     monkeypatch.setenv("SONO_MJ_CACHE", str(tmp_path / "env"))
     assert cache.cache_root() == tmp_path / "env"

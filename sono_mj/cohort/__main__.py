@@ -4,6 +4,7 @@
     python -m sono_mj.cohort preview [--out docs/cohort_preview.png] [--seed N] [--voxel-mm 0.5]
                                      [--subjects 0 5 10 15]
     python -m sono_mj.cohort splits  [--seed N]
+    python -m sono_mj.cohort prune   [--cache-dir DIR] [--dry-run]   (old generator versions)
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--voxel-mm", type=float, default=0.5)
     p.add_argument("--subjects", type=int, nargs="+", default=[0, 5, 10, 15])
+    r = sub.add_parser("prune", help="delete cached cohorts of other generator versions")
+    r.add_argument("--cache-dir", default=None)
+    r.add_argument("--dry-run", action="store_true")
     s = sub.add_parser("splits", help="print the split layout as JSON")
     s.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -47,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
 
             out = preview_figure(args.out, subjects=tuple(args.subjects), seed=args.seed, voxel_mm=args.voxel_mm)
             print(f"wrote {out}")
+        elif args.command == "prune":
+            from sono_mj.cohort.cache import prune
+
+            for folder in prune(args.cache_dir, dry_run=args.dry_run):
+                print(("would remove " if args.dry_run else "removed ") + str(folder))
         else:
             from sono_mj.cohort.splits import SETTINGS, split_ids
 

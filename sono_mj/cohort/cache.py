@@ -173,6 +173,32 @@ def build_cohort(
     return folder
 
 
+def prune(cache_dir: str | os.PathLike | None = None, dry_run: bool = False) -> list[Path]:
+    """Remove cohort folders of other generator versions from the cache root; returns them.
+
+    Folders of the current version (any seed or voxel size) are kept. Nothing else in the
+    cache root is touched.
+    """
+    import shutil
+
+    removed = []
+    root = cache_root(cache_dir)
+    if not root.is_dir():
+        return removed
+    for folder in sorted(root.glob("cohort-v*")):
+        if not folder.is_dir():
+            continue
+        try:
+            version = json.loads((folder / MANIFEST).read_text())["key"]["generator_version"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+            version = folder.name.split("-")[1][1:]  # cohort-v<version>-...
+        if version != generator.GENERATOR_VERSION:
+            removed.append(folder)
+            if not dry_run:
+                shutil.rmtree(folder, ignore_errors=True)
+    return removed
+
+
 def load_split(
     setting: str = "intra",
     part: str = "train",
