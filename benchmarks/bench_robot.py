@@ -69,7 +69,7 @@ def _commands(volume, surface, rng, count: int):
 
 
 def _median_ms(times: list[float]) -> float:
-    return round(float(np.median(times)) * 1e3, 3)
+    return round(float(np.median(times)) * 1e3, 4)
 
 
 def run(quick: bool = False) -> dict:

@@ -608,6 +608,7 @@ class IiwaBackend:
             "tracking_error_deg": float(np.rad2deg(orientation_error(achieved, commanded))),
             "tangential_error_mm": float(np.linalg.norm(dp - normal * n) * 1e3),
             "normal_offset_mm": normal * 1e3,
+            "skin_slope_deg": float(np.rad2deg(np.arccos(np.clip(n[2], -1.0, 1.0)))),
             "ik_converged": bool(res.converged),
             "ik_iterations": int(res.iterations),
             "contact_lost_ms": float(lost * 1e3),
