@@ -5,11 +5,14 @@ Per commanded pose (one action)::
     commanded probe pose (position on the skin, from the task)
       -> mink IK from the current joints            (sono_mj.robot.ik, daqp)
       -> feasibility: reach, IK convergence, joint limits, arm collisions
-      -> minimum-jerk trajectory q_ref(t) from the current joints to the IK solution,
-         and a Cartesian reference sliding along the skin (z = surface(x, y))
-      -> MuJoCo physics (2 ms steps): joint trajectory servo + Cartesian impedance on
-         the probe face pressing 5 N along the skin normal (sono_mj.robot.control)
-      -> settle, then the achieved pose = forward kinematics of the site probe_face
+      -> minimum-jerk trajectory q_ref(t) from the current joints to the IK solution
+         (IK knots if the arm reconfigures), and a Cartesian reference sliding along the
+         skin (z = surface(x, y))
+      -> MuJoCo physics (2 ms steps): joint trajectory servo with inertia and damping
+         feedforward, its reference floating along the skin normal, + Cartesian
+         impedance on the probe face pressing 5 N along the normal (sono_mj.robot.control)
+      -> settle until the probe face is still, then the achieved pose = forward
+         kinematics of the site probe_face (and info: joints, contact force, errors)
 
 The scene is composed per volume with ``mujoco.MjSpec`` (sono_mj.robot.scene; why MjSpec
 and not dm_control.mjcf: see there) and cached per volume.
@@ -55,7 +58,7 @@ from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
 from sono_mj.pose import ProbePose, orientation_error, rotation_about
 from sono_mj.robot.control import FastSurface, ImpedanceController, mat2quat, min_jerk, robot_contacts, rotvec
 from sono_mj.robot.control import expmap as _expmap
-from sono_mj.robot.ik import ProbeIK
+from sono_mj.robot.ik import IKResult, ProbeIK
 from sono_mj.robot.kinematics import DH_D, JOINT_NAMES, JOINT_SPEEDS, SHOULDER_TO_WRIST
 from sono_mj.robot.scene import SceneOptions, build_scene, default_base_pose
 
@@ -421,7 +424,7 @@ class IiwaBackend:
         lift = self.tip_radius * (1.0 + float(pose.z_axis @ n))
         return pose.with_position(pose.position + lift * n) if lift > 0 else pose
 
-    def _failure_status(self, target: ProbePose, res) -> str:
+    def _failure_status(self, target: ProbePose, res: IKResult) -> str:
         wrist = target.position - FACE_TO_WRIST * target.z_axis
         if np.linalg.norm(wrist - self.shoulder) > SHOULDER_TO_WRIST - 1e-3:
             return "unreachable"
@@ -594,7 +597,7 @@ class IiwaBackend:
             k += every
         return self._unstable(), longest * ch * dt
 
-    def _result(self, commanded: ProbePose, status: str, res, lost: float) -> MoveResult:
+    def _result(self, commanded: ProbePose, status: str, res: IKResult, lost: float) -> MoveResult:
         mujoco.mj_forward(self.model, self.data)  # site pose, contacts and sensors of the final qpos
         achieved = self.ctrl.site_pose()
         dp = achieved.position - commanded.position

@@ -95,12 +95,6 @@ class SceneOptions:
     offscreen: tuple[int, int] = (1280, 960)
 
 
-def _quat_from_matrix(r: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(r, dtype=float).reshape(-1))
-    return q
-
-
 def _strip(name: str) -> str:
     return name[len(_PROBE_PREFIX) :] if name.startswith(_PROBE_PREFIX) else name
 
