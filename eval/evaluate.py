@@ -142,6 +142,7 @@ def run_episode(
             on_step(env, obs, info, action)
         if terminated or truncated:
             break
+    final_event = "max_steps" if truncated and not terminated else str(info["event"])
     achieved = ProbePose.from_matrix(info["probe_pose"])
     final_image, goal_image = ssim_images(base, achieved, goal)
     return episode_metrics(
@@ -154,7 +155,7 @@ def run_episode(
         volume_name=info.get("volume_name", ""),
         case=case.case,
         seed=case.seed,
-        final_event=info["event"],
+        final_event=final_event,
         start=start,
         confidence_changes=confidence_changes or None,
     )

@@ -388,10 +388,15 @@ def main(argv: Sequence[str] | None = None) -> int:
              f"({env.unwrapped.get_volume(args.volume_index).name}), case {args.case} | robot: {args.robot}")
     keep_width = min(args.size[0], max(args.gif_width, args.sheet_width))
     t0 = time.perf_counter()
+    from sono_mj.exceptions import SonoMJError
+
     try:
         record = record_rollout(env, policy, case, on_frame=video, size=tuple(args.size), scene=args.scene,
                                 confidence=not args.no_confidence, keep_width=keep_width,
                                 progress=not args.no_progress, title=title)
+    except SonoMJError as err:
+        print(f"cannot render this case: {err}", file=sys.stderr)
+        return 1
     finally:
         if video is not None:
             video.close()
