@@ -268,3 +268,22 @@ def test_signed_colours_and_frame_selection():
     assert select_frames(6, 3) == [0, 1, 2] and select_frames(3, 0) == []
     sheet = contact_sheet([np.zeros((10, 20, 3), np.uint8)] * 5, columns=2, margin=2)
     assert sheet.shape == (3 * 10 + 4 * 2, 2 * 20 + 3 * 2, 3)
+
+
+def test_a_checkpoint_trained_by_train_dqn_evaluates(volumes, tmp_path):
+    """The trainer's own smoke run (on two phantom files) -> eval.evaluate rows with finite columns."""
+    dqn = pytest.importorskip("train.dqn")
+    from eval.policy import load_checkpoint_policy
+    from sono_mj.volume import save_volume
+
+    files = [str(save_volume(v, tmp_path / f"{v.name}.npz")) for v in volumes]
+    run = tmp_path / "smoke"
+    argv = ["--preset", "smoke", "--run-dir", str(run), "--volumes", *files, "--eval-episodes", "0", "--no-progress", "--threads", "1"]
+    assert dqn.main(argv) == 0
+    policy = load_checkpoint_policy(run)
+    assert policy.label == "SonoRL w/o conf" and policy.env_kwargs["image_shape"] == (32, 32)
+    result = evaluate([(policy, "checkpoint", str(run)), (ExpertPolicy(), "expert", "baseline")], volumes=volumes,
+                      cases_per_volume=1, max_steps=20, progress=False)
+    for row in result.rows:
+        _assert_finite_row(row.summary)
+        assert row.summary["cases"] == 2
