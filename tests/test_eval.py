@@ -236,6 +236,22 @@ def test_configure_gl_keeps_an_explicit_choice(monkeypatch):
     assert configure_gl() == "osmesa"
 
 
+def test_configure_gl_falls_back_from_egl_to_osmesa(monkeypatch):
+    import sys
+
+    import eval.render as render
+
+    for name in ("MUJOCO_GL", "PYOPENGL_PLATFORM"):  # restored afterwards, whatever configure_gl sets
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
+    monkeypatch.delitem(sys.modules, "mujoco", raising=False)  # as before MuJoCo is imported
+    tried = []
+    monkeypatch.setattr(render, "_gl_works", lambda backend: tried.append(backend) or backend == "osmesa")
+    assert render.configure_gl() == "osmesa"
+    assert tried == ["egl", "osmesa"]
+    assert render.os.environ["MUJOCO_GL"] == "osmesa"
+
+
 def test_render_with_the_iiwa_shows_the_mujoco_scene():
     """With the robot the 3-D panel is the backend's MuJoCo view (skipped without the iiwa backend or GL)."""
     pytest.importorskip("sono_mj.backends.iiwa")
