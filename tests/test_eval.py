@@ -303,3 +303,33 @@ def test_a_checkpoint_trained_by_train_dqn_evaluates(volumes, tmp_path):
     for row in result.rows:
         _assert_finite_row(row.summary)
         assert row.summary["cases"] == 2
+
+
+def _cached_cohort(voxel_mm: float = 1.0) -> bool:
+    try:
+        from sono_mj.cohort import cohort_dir
+    except ImportError:
+        return False
+    try:
+        manifest = json.loads((cohort_dir(0, voxel_mm) / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(manifest.get("complete"))
+
+
+@pytest.mark.skipif(not _cached_cohort(1.0), reason="the 1 mm cohort is not in the cache (python -m sono_mj.cohort build --voxel-mm 1)")
+def test_expert_high_random_low_on_the_cohort_test_volumes():
+    """The intra-patient test split of the synthetic cohort (1 mm voxels), one start per volume.
+
+    Measured with the full protocol (3 starts, 24 cases): expert 24/24 in both settings
+    (0.43 mm / 0.55 deg mean final error intra), random 0/24.
+    """
+    result = evaluate([(RandomPolicy(), "random", "baseline"), (ExpertPolicy(), "expert", "baseline")],
+                      setting="intra", voxel_mm=1.0, cases_per_volume=1, progress=False)
+    random_row, expert_row = result.rows
+    assert result.protocol["data"] == "synthetic cohort" and expert_row.summary["cases"] == 8
+    for row in result.rows:
+        _assert_finite_row(row.summary)
+    assert expert_row.summary["success_rate"] >= 7 / 8
+    assert random_row.summary["success_rate"] <= 1 / 8
+    assert expert_row.summary["position_error_mm"]["mean"] < 2.0
