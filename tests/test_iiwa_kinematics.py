@@ -87,7 +87,8 @@ def test_scene_probe_site_is_dh_chain_times_probe_offset(back_scene):
     assert np.allclose(offset, [0, 0, 0.160])
     data = mujoco.MjData(model)
     rng = np.random.default_rng(1)
-    tool = np.eye(4)
+    tool = np.eye(4)  # the mount turns the probe 90 deg about the flange axis
+    tool[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
     tool[:3, 3] = offset
     for _ in range(50):
         q = rng.uniform(-1.0, 1.0, 7) * JOINT_LIMITS

@@ -29,8 +29,9 @@ from sono_mj.task import apply_action
 from tests.test_iiwa_kinematics import curved_back
 
 PLUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
-TOOL = np.eye(4)
-TOOL[2, 3] = 0.160  # flange -> probe face (assets/c5_1b_probe.xml)
+TOOL = np.eye(4)  # flange -> probe face: turned 90 deg about z (the mount), 0.160 m along z
+TOOL[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+TOOL[2, 3] = 0.160
 LOST_MS = 10.0  # "no loss of contact longer than a few milliseconds": at most five 2 ms steps
 #: The tolerances hold on skin up to this slope. The PLUS phantom is a block: a plateau
 #: with 70-85 deg walls (13 % of its start region), where a 2 mm height field and the

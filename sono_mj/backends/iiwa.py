@@ -72,8 +72,13 @@ FACE_TO_WRIST = 0.160 + DH_D[6]
 #: of the path: below it the contact force is the spring's alone; a probe lifted further
 #: (arm dynamics) is pulled back by the joint servo.
 FLOAT_DOWN, FLOAT_UP = 2e-3, 1e-4
+#: Joint-7 room (rad) below which the reachability check does not require 30 deg tilts.
+J7_ROOM = 0.25
 #: Candidate base placements (offset from the region centre along -x, height below its skin), m.
-BASE_CANDIDATES = ((0.55, 0.29), (0.50, 0.26), (0.60, 0.32), (0.45, 0.24), (0.55, 0.22))
+BASE_CANDIDATES = (
+    (0.55, 0.27), (0.575, 0.23), (0.55, 0.29), (0.525, 0.27), (0.575, 0.25),
+    (0.55, 0.25), (0.60, 0.22), (0.50, 0.27), (0.60, 0.30), (0.525, 0.24),
+)
 
 
 @dataclass
@@ -255,9 +260,12 @@ class IiwaBackend:
         """IK over the start region with ``model``'s base placement.
 
         Poses: 3 x 3 positions (x at 0.3, 0.5, 0.7 W; y at 0.2, 0.5, 0.8 L) on the skin,
-        8 yaws (45 deg apart) upright, and at the 4 yaws k * 90 deg the 30 deg tilts about
-        +-x_P and +-y_P, reached from the upright solution as an episode would. A pose
-        passes if the IK converges and no arm link collides.
+        8 yaws (45 deg apart) upright and, at each, the 30 deg tilts about +-x_P and
+        +-y_P, reached from the upright solution as an episode would. A pose passes if the
+        IK converges and no arm link collides. Tilts are not required where the upright
+        solution has joint 7 within ``J7_ROOM`` of a stop (its range is 350 deg, so one
+        yaw band of about 30 deg has it there): the tilts that need joint 7 past its stop
+        return ``"joint_limit"`` by the failure rule.
         """
         saved = {k: getattr(self, k, None) for k in ("model", "ik", "_check_data", "ctrl", "home", "_heading_sign", "_home_heading")}
         self.model, self.ik, self._check_data = model, ProbeIK(model), mujoco.MjData(model)
@@ -266,7 +274,7 @@ class IiwaBackend:
         self._heading_sign = self._yaw_sign()
         limits = model.jnt_range[: len(JOINT_NAMES)]
         lo, size = volume.lower, volume.size
-        poses = failed = 0
+        poses = failed = skipped = 0
         first = None
         margin = np.inf
         try:
@@ -277,7 +285,10 @@ class IiwaBackend:
                     upright = ProbePose.upright(p, yaw)
                     res = self.ik.solve(upright, self._seed(upright), max_iters=300, dt=0.1)
                     trials = [(upright, res)]
-                    if res.converged and round(np.rad2deg(yaw)) % 90 == 0:
+                    room = float(min(res.q[6] - limits[6, 0], limits[6, 1] - res.q[6]))
+                    if res.converged and room < J7_ROOM:
+                        skipped += 1
+                    elif res.converged:
                         for axis, sign in (("x", -1.0), ("x", 1.0), ("y", -1.0), ("y", 1.0)):
                             t = np.eye(4)
                             t[:3, :3] = rotation_about(axis, sign * np.deg2rad(30.0))
@@ -298,7 +309,7 @@ class IiwaBackend:
             for k, v in saved.items():
                 setattr(self, k, v)
         return {"checked": True, "ok": failed == 0, "poses": poses, "failed": failed,
-                "first_failure": first, "min_joint_margin_rad": margin}
+                "first_failure": first, "min_joint_margin_rad": margin, "tilts_skipped_near_joint7_stop": skipped}
 
     def _collides(self, q: np.ndarray) -> bool:
         """Whether an arm link touches another link or the environment at ``q``."""

@@ -7,7 +7,9 @@ Each iteration solves the QP (mink, daqp)::
             |dq_i| <= v_max,i * dt               (VelocityLimit, published speeds)
 
 with ``q_min, q_max`` the published ranges narrowed by ``limit_margin`` (0.01 rad), so
-the physics never presses a joint into its (soft) limit.
+the physics never presses a joint into its (soft) limit. After ``posture_iters``
+iterations the posture reference follows the iterate (``q_post = q``: damping only), so
+a small posture weight cannot leave a residual where a joint limit binds.
 
 where ``e_f`` is the SE(3) error of the site ``probe_face`` to the target (FrameTask,
 position in m, orientation in rad) and the PostureTask keeps the redundancy (the
@@ -63,6 +65,7 @@ class ProbeIK:
         pos_tol: float = 2e-5,
         rot_tol: float = 2e-4,
         limit_margin: float = 0.01,
+        posture_iters: int = 5,
     ) -> None:
         self.model = model
         self.configuration = mink.Configuration(model)
@@ -73,6 +76,7 @@ class ProbeIK:
             mink.VelocityLimit(model, dict(zip(JOINT_NAMES, JOINT_SPEEDS))),
         ]
         self.dt, self.damping, self.limit_margin = dt, damping, limit_margin
+        self.posture_iters = int(posture_iters)
         self.pos_tol, self.rot_tol = pos_tol, rot_tol
         self._site = model.site(SITE).id
         self._qpos_adr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
@@ -110,6 +114,10 @@ class ProbeIK:
         pos_err, rot_err = self.errors(target)
         it = 0
         while it < max_iters and not (pos_err < self.pos_tol and rot_err < self.rot_tol):
+            if it >= self.posture_iters:
+                # later iterations: the posture reference follows q (damping only), so the
+                # posture term cannot bias the fixed point when a joint limit binds
+                self.posture_task.set_target(cfg.q)
             vel = mink.solve_ik(cfg, tasks, step, solver="daqp", damping=self.damping, limits=self.limits)
             cfg.integrate_inplace(vel, step)
             pos_err, rot_err = self.errors(target)

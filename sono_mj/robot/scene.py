@@ -7,7 +7,8 @@ The scene for one volume is::
     |-- patient: height field of ``surface.heightmap(resolution)``, placed so that its
     |            elevation at world (x, y) is the volume's skin height there
     |-- base (pose from :func:`default_base_pose`) -- iiwa link1..link7 -- flange site
-    |                                                  `-- probe (assets/c5_1b_probe.xml)
+    |                                                  `-- mount frame (Rz(PROBE_MOUNT_YAW))
+    |                                                      `-- probe (assets/c5_1b_probe.xml)
     |                                                        `-- site probe_face = frame P
     |-- mocap "surface_target": commanded skin point, axes (t1, t2, n) of the surface
     `-- mocap "probe_target":   commanded probe orientation
@@ -49,6 +50,11 @@ PROBE_XML = ASSETS / "c5_1b_probe.xml"
 #: Collision bits: probe tip (1), arm links (2); the patient and bed collide with both.
 PATIENT_CONTYPE, PATIENT_CONAFFINITY = 1, 3
 _PROBE_PREFIX = "c5/"
+#: The probe is mounted turned by this angle (rad) about the flange axis: joint 7 then sits
+#: mid-range (about -+90 deg) when the array lies along the spine (yaw 0 or 180 deg, the
+#: sagittal views the task aims at), and its 10 deg gap (the range is 350 deg) falls on a
+#: transverse orientation.
+PROBE_MOUNT_YAW = np.pi / 2
 
 
 @dataclass(frozen=True)
@@ -99,13 +105,15 @@ def _strip(name: str) -> str:
     return name[len(_PROBE_PREFIX) :] if name.startswith(_PROBE_PREFIX) else name
 
 
-def default_base_pose(surface: SurfaceMap, offset: float = 0.55, height: float = 0.29) -> tuple[np.ndarray, float]:
+def default_base_pose(surface: SurfaceMap, offset: float = 0.55, height: float = 0.27) -> tuple[np.ndarray, float]:
     """Base position and yaw: beside the patient, facing the centre of the start region.
 
     The start region is x in [0.3, 0.7] W, y in [0.2, 0.8] L (DESIGN.md). The base sits
     ``offset`` metres on the -x side (the patient's left) of the region's centre and
-    ``height`` below its skin, so the probe face there is where the ``home`` keyframe
-    puts it (0.55 m in front of the base, 0.29 m above it, pointing down).
+    ``height`` below its skin; the ``home`` keyframe puts the probe face 0.55 m in front
+    of the base and 0.29 m above it, pointing down (2 cm above the skin with the defaults).
+    The defaults (0.55 m, 0.27 m) pass the reachability check on all 41 volumes of the
+    synthetic cohort, the PLUS phantom and the test volumes.
     """
     xs, ys = surface.xs, surface.ys
     cx = xs[0] + 0.5 * (xs[-1] - xs[0])
@@ -150,7 +158,9 @@ def build_scene(
 
     # -- probe at the flange
     probe = mujoco.MjSpec.from_file(str(PROBE_XML))
-    spec.attach(probe, site=spec.site("flange"), prefix=_PROBE_PREFIX)
+    flange = spec.site("flange")
+    mount = spec.body("link7").add_frame(pos=flange.pos, quat=[np.cos(PROBE_MOUNT_YAW / 2), 0.0, 0.0, np.sin(PROBE_MOUNT_YAW / 2)])
+    spec.attach(probe, frame=mount, prefix=_PROBE_PREFIX)
     # keep the probe's own names (probe_face ...): strip the attach prefix again
     for group in (spec.bodies, spec.geoms, spec.sites, spec.sensors, spec.meshes, spec.materials):
         for element in group:
