@@ -24,7 +24,7 @@ import pytest
 import sono_mj
 from sono_mj.backends import make_backend
 from sono_mj.pose import ProbePose, orientation_error
-from sono_mj.robot.kinematics import JOINT_LIMITS, forward_kinematics
+from sono_mj.robot.kinematics import JOINT_LIMITS, JOINT_TORQUES, forward_kinematics
 from sono_mj.task import apply_action
 from tests.test_iiwa_kinematics import curved_back
 
@@ -89,12 +89,14 @@ def tip_force(backend) -> float:
     return total
 
 
-def check_move(backend, surface, commanded: ProbePose, result, dynamic: bool = True) -> dict:
+def check_move(backend, surface, commanded: ProbePose, result, dynamic: bool = True, moving: bool = True) -> dict:
     assert result.status == "ok", result.info
     achieved, info = result.achieved, result.info
     q = info["joint_positions"]
     assert q.shape == (7,)
     assert np.all(np.abs(q) <= JOINT_LIMITS + 1e-6), q
+    torque = backend.data.qfrc_actuator[backend.ctrl.vadr]
+    assert np.all(np.abs(torque) <= JOINT_TORQUES + 1e-6), torque  # published torque limits
     # achieved pose = DH forward kinematics of the joints (independent reference)
     t = forward_kinematics(q, TOOL)
     np.testing.assert_allclose(achieved.position, backend.base_pos + t[:3, 3], atol=1e-9)
@@ -114,7 +116,8 @@ def check_move(backend, surface, commanded: ProbePose, result, dynamic: bool = T
     if dynamic:
         assert force == pytest.approx(5.0, abs=1.0)
         assert tip_force(backend) == pytest.approx(force, abs=0.05)
-        assert info["contact_lost_ms"] <= LOST_MS
+        if moving:  # a reset places the probe on the skin, then lets it settle in
+            assert info["contact_lost_ms"] <= LOST_MS
     return {"tangential_mm": tangential * 1e3, "normal_mm": abs(normal) * 1e3, "deg": angle, "force_err": abs(force - 5.0)}
 
 
@@ -172,3 +175,13 @@ def test_kinematic_option_realises_the_ik_solution():
             stats = check_move(backend, surface, commanded, backend.move(commanded), dynamic=False)
             assert stats["tangential_mm"] < 0.05 and stats["deg"] < 0.05
     backend.close()
+
+
+def test_reset_at_any_yaw_presses_5_newton(scene):
+    volume, surface, backend = scene
+    rng = np.random.default_rng(3)
+    start = random_start(volume, surface, rng)
+    for yaw in np.deg2rad(np.arange(0.0, 360.0, 20.0)):
+        commanded = ProbePose.upright(start.position, yaw)
+        result = backend.reset(commanded, rng)
+        check_move(backend, surface, commanded, result, moving=False)
