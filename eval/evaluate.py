@@ -370,6 +370,26 @@ def write_outputs(evaluation: Evaluation, out: str | Path) -> tuple[Path, Path]:
 
 
 # -- command line -------------------------------------------------------------------------
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--volumes FILE ...`` / ``--phantom N``: other test data than the cohort's split."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--volumes", nargs="+", default=None, metavar="FILE",
+                       help="test volumes (.mha/.nrrd/.nii/.npz with .goal.json) instead of the cohort's test split")
+    group.add_argument("--phantom", type=int, default=None, metavar="N",
+                       help="N analytic phantom volumes (1 mm) instead of the cohort (quick looks)")
+
+
+def data_from_arguments(args: argparse.Namespace) -> list[Any] | None:
+    """The volumes named by :func:`add_data_arguments` (None: the cohort's test split)."""
+    if args.volumes:
+        return list(args.volumes)
+    if args.phantom:
+        from sono_mj.phantom import phantom_volumes
+
+        return phantom_volumes(int(args.phantom), voxel_mm=1.0)
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m eval.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", action="append", default=[], metavar="[LABEL=]PATH",
@@ -383,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of the start poses")
     parser.add_argument("--cases-per-volume", type=int, default=3)
     parser.add_argument("--max-volumes", type=int, default=None, help="use only the first N test volumes (quick runs)")
+    add_data_arguments(parser)
     parser.add_argument("--max-steps", type=int, default=120)
     parser.add_argument("--voxel-mm", type=float, default=0.5, help="cohort voxel size")
     parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("ROWS", "COLS"),
@@ -413,6 +434,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         setting=args.setting,
         robot=args.robot,
         seed=args.seed,
+        volumes=data_from_arguments(args),
         voxel_mm=args.voxel_mm,
         cases_per_volume=args.cases_per_volume,
         max_steps=args.max_steps,

@@ -354,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="3-D panel: the backend's MuJoCo view (auto with a robot) or matplotlib's")
     parser.add_argument("--seed", type=int, default=0, help="protocol seed of the start poses")
     parser.add_argument("--volume-index", type=int, default=0, help="test volume")
+    from eval.evaluate import add_data_arguments
+
+    add_data_arguments(parser)
     parser.add_argument("--case", type=int, default=0, help="start pose number on that volume")
     parser.add_argument("--max-steps", type=int, default=120)
     parser.add_argument("--voxel-mm", type=float, default=0.5)
@@ -371,15 +374,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     gl = configure_gl() if args.robot != "none" else os.environ.get("MUJOCO_GL")
-    from eval.evaluate import TestCase, case_seed, data_source, make_env
+    from eval.evaluate import TestCase, case_seed, data_from_arguments, data_source, make_env
     from eval.policy import load_checkpoint_policy, make_baseline
 
     if args.checkpoint:
         policy = load_checkpoint_policy(args.checkpoint, device=args.device)
     else:
         policy = make_baseline(args.policy or "expert")
-    env = make_env(args.setting, args.robot, None, args.voxel_mm, args.max_steps, **policy.env_kwargs)
-    data = data_source(env)
+    volumes = data_from_arguments(args)
+    env = make_env(args.setting, args.robot, volumes, args.voxel_mm, args.max_steps, **policy.env_kwargs)
+    data = data_source(env, volumes)
     case = TestCase(args.volume_index, args.case, case_seed(args.seed, args.volume_index, args.case))
     out = Path(args.out)
     as_gif = out.suffix.lower() == ".gif"
