@@ -333,3 +333,18 @@ def test_expert_high_random_low_on_the_cohort_test_volumes():
     assert expert_row.summary["success_rate"] >= 7 / 8
     assert random_row.summary["success_rate"] <= 1 / 8
     assert expert_row.summary["position_error_mm"]["mean"] < 2.0
+
+
+def test_render_cli_writes_video_gif_and_sheet(tmp_path, monkeypatch):
+    import imageio.v3 as iio
+
+    from eval.render import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    out = tmp_path / "r.mp4"
+    argv = ["--policy", "expert", "--phantom", "1", "--max-steps", "3", "--size", "640", "352", "--out", str(out),
+            "--gif", "--sheet", str(tmp_path / "s.png"), "--sheet-frames", "2", "--gif-width", "320", "--no-progress"]
+    assert main(argv) == 0
+    assert len(list(iio.imiter(out))) == 4
+    assert iio.imread(tmp_path / "r.gif", index=None).shape[:3] == (4, 176, 320)
+    assert iio.imread(tmp_path / "s.png").shape[1] > 2 * 320
