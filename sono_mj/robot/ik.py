@@ -25,7 +25,7 @@ import mink
 import mujoco
 import numpy as np
 
-from sono_mj.pose import ProbePose
+from sono_mj.pose import ProbePose, pose_errors
 from sono_mj.robot.kinematics import JOINT_NAMES, JOINT_SPEEDS
 
 SITE = "probe_face"
@@ -88,9 +88,7 @@ class ProbeIK:
 
     def errors(self, target: ProbePose) -> tuple[float, float]:
         p, r = self.site_pose()
-        rel = r.T @ target.rotation
-        angle = np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0))
-        return float(np.linalg.norm(p - target.position)), float(angle)
+        return pose_errors(ProbePose(p, r), target)
 
     def solve(
         self,
