@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -106,6 +111,30 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
     assert a["rollout"]["actions"] == b["rollout"]["actions"]
     config = json.loads((tmp_path / "half" / "config.json").read_text())
     assert config["iterations"] == 60 and config["num_envs"] == 2
+
+    # a real kill: SIGTERM a CLI run mid-way; it checkpoints at a safe point; resuming it
+    # ends bit-identical to the uninterrupted run
+    killed = tmp_path / "killed"
+    flags = ["--env-id", ENV_ID, "--image-shape", "16", "16", "--width", "0.25", "--max-steps", "20",
+             "--buffer-size", "4000", "--target-update-interval", "7", "--eps-start", "0.5", "--eps-end", "0.05",
+             "--eps-decay-steps", "150", "--lr-boundaries", "1000", "--lr-values", "0.01", "0.001",
+             "--num-envs", "2", "--vector", "sync", "--pretrain-demos", "100", "--pretrain-updates", "20",
+             "--demo-init", "60", "--iterations", "60", "--train-frequency", "3", "--learning-starts", "0",
+             "--checkpoint-interval", "40", "--eval-episodes", "0", "--no-progress", "--threads", "1",
+             "--run-dir", str(killed)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "train.dqn", *flags], env=env, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while latest_checkpoint(killed) is None and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode in (0, 130), err.decode()[-2000:]
+    assert main(["--resume", "--run-dir", str(killed), "--no-progress"]) == 0
+    c, _ = load_checkpoint(latest_checkpoint(killed))
+    assert c["counters"] == a["counters"]
+    for key, value in _weights(tmp_path / "full").items():
+        torch.testing.assert_close(value, _weights(killed)[key], rtol=0, atol=0)
 
 
 def test_async_workers_match_in_process_envs(tmp_path: Path) -> None:

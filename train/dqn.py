@@ -108,7 +108,7 @@ class Config:
     lr_boundaries: tuple[int, ...] = _arg((40_000, 80_000, 110_000), "training steps where the learning rate changes", type=int, nargs="+")
     lr_values: tuple[float, ...] = _arg((1e-2, 1e-3, 5e-4, 1e-4), "learning rates (one more than boundaries)", type=float, nargs="+")
     td_loss: str = _arg("huber", "TD loss", choices=("huber", "mse"))
-    grad_clip: float = _arg(10.0, "max gradient norm (0: off)")
+    grad_clip: float = _arg(0.0, "max gradient norm (0: off, as in the paper)")
     # -- demonstrations and pre-training
     pretrain_demos: int = _arg(100_000, "expert transitions collected for pre-training")
     pretrain_updates: int = _arg(10_000, "pre-training updates")
@@ -120,6 +120,7 @@ class Config:
     checkpoint_keep: int = _arg(2, "complete checkpoints kept")
     log_interval: int = _arg(100, "training steps between TensorBoard loss scalars")
     eval_episodes: int = _arg(24, "episodes per policy in the final evaluation (0: none)")
+    eval_pretrained: bool = _arg(False, "also evaluate the greedy policy right after pre-training")
     progress: bool = _arg(True, "tqdm progress bars")
 
     def resolved_iterations(self) -> int:
@@ -138,10 +139,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # cohort voxels, the schedule cut to 1.5k training steps (15k interaction steps).
     "quick": dict(
         image_shape=(64, 64), width=0.5, voxel_mm=1.0,
-        pretrain_demos=8_000, pretrain_updates=1_000, buffer_size=20_000, demo_init=2_000,
-        iterations=1_500, target_update_interval=100, eps_decay_steps=10_000,
-        lr_boundaries=(500, 1_000, 1_300), lr_values=(1e-2, 1e-3, 5e-4, 1e-4),
-        checkpoint_interval=5_000, log_interval=20, eval_episodes=24,
+        pretrain_demos=10_000, pretrain_updates=3_000, pretrain_lr=1e-3, buffer_size=30_000, demo_init=2_000,
+        iterations=2_000, target_update_interval=200, eps_decay_steps=10_000,
+        lr_boundaries=(700, 1_400, 1_800), lr_values=(1e-3, 5e-4, 2.5e-4, 1e-4),
+        checkpoint_interval=5_000, log_interval=20, eval_episodes=24, eval_pretrained=True,
     ),
     # < 2 min on 2 CPU cores: proves the install and the whole pipeline, learns nothing.
     "smoke": dict(
@@ -157,11 +158,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 def build_parser() -> argparse.ArgumentParser:
     """One ``--flag`` per :class:`Config` field (default None = "not given")."""
     parser = argparse.ArgumentParser(prog="python -m train.dqn", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     epilog="Defaults are the paper's values; --preset quick/smoke override some (explicit flags win).")
     for f in fields(Config):
         meta = dict(f.metadata)
         name = "--" + f.name.replace("_", "-")
-        help_text = f"{meta.pop('help')} (paper: {f.default})"
+        help_text = f"{meta.pop('help')} (default: {f.default})"
         if isinstance(f.default, bool):
             parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
             continue
@@ -440,11 +441,14 @@ def load_q_network(path: str | Path, map_location: str | torch.device = "cpu") -
 
 
 # ====================================================================== evaluation
-def evaluate(policy: Callable[[np.ndarray, Any], np.ndarray], cfg: Config, episodes: int) -> dict[str, Any]:
+def evaluate(policy: Callable[[np.ndarray, Any], np.ndarray], cfg: Config, episodes: int, envs: VectorEnv | None = None) -> dict[str, Any]:
     """Run ``episodes`` test-mode episodes on the training volumes; the same start poses for
-    every policy (episode ``e`` of environment ``i`` has a fixed seed)."""
-    n = max(1, min(cfg.num_envs, episodes))
-    envs = make_vector_env(cfg, mode="test", num_envs=n)
+    every policy (episode ``e`` of environment ``i`` has a fixed seed). ``envs``: test-mode
+    environments to reuse (default: made and closed here)."""
+    own = envs is None
+    if envs is None:
+        envs = make_vector_env(cfg, mode="test", num_envs=max(1, min(cfg.num_envs, episodes)))
+    n = envs.num_envs
     try:
         rollout = Rollout(envs, seed=cfg.seed, purpose=EVAL_SEEDS)
         obs = rollout.reset()
@@ -454,7 +458,8 @@ def evaluate(policy: Callable[[np.ndarray, Any], np.ndarray], cfg: Config, episo
             obs, finished = rollout.step(policy(obs, envs))
             results += [ep for ep in finished if ep["episode"] < quota[ep["env"]]]
     finally:
-        envs.close()
+        if own:
+            envs.close()
     results.sort(key=lambda ep: (ep["episode"], ep["env"]))
     mean = lambda key: float(np.mean([ep[key] for ep in results]))  # noqa: E731
     return {
@@ -471,6 +476,21 @@ def evaluate(policy: Callable[[np.ndarray, Any], np.ndarray], cfg: Config, episo
         "steps": mean("length"),
         "return": mean("return"),
     }
+
+
+def evaluate_baselines(q_net: torch.nn.Module, cfg: Config, device: torch.device, episodes: int) -> dict[str, dict[str, Any]]:
+    """Greedy Q-network, random and expert policies on the same start poses."""
+    from sono_mj.policies import ExpertPolicy, RandomPolicy
+
+    envs = make_vector_env(cfg, mode="test", num_envs=max(1, min(cfg.num_envs, episodes)))
+    try:
+        return {
+            "greedy": evaluate(GreedyQPolicy(q_net, device), cfg, episodes, envs),
+            "random": evaluate(RandomPolicy(int(envs.single_action_space.n), seed=cfg.seed), cfg, episodes, envs),
+            "expert": evaluate(ExpertPolicy(), cfg, episodes, envs),
+        }
+    finally:
+        envs.close()
 
 
 # ====================================================================== training
@@ -597,15 +617,16 @@ def train(cfg: Config) -> dict[str, Any]:
 
             expert = ExpertPolicy()
             bar = _progress(cfg.pretrain_demos, c["demo_steps"], "demonstrations", cfg.progress)
-            while c["demo_steps"] < cfg.pretrain_demos:
+            while c["demo_steps"] < cfg.pretrain_demos and not stop.requested:
                 obs, finished = rollout.step(expert(obs, envs))
                 c["demo_steps"] += cfg.num_envs
                 c["transitions"] += cfg.num_envs
                 log_episodes(finished, "demo", c["demo_steps"])
                 bar.update(cfg.num_envs)
             bar.close()
-            c["phase"] = "pretrain"
-            checkpoint(f"pretrain_{0:09d}")
+            if not stop.requested:
+                c["phase"] = "pretrain"
+                checkpoint(f"pretrain_{0:09d}")
 
         # -- line 2: pre-training on the demonstrations (DQfD: TD + large margin)
         if c["phase"] == "pretrain":
@@ -631,6 +652,11 @@ def train(cfg: Config) -> dict[str, Any]:
                 target_net.load_state_dict(q_net.state_dict())
                 c["phase"] = "rl"
                 checkpoint(f"step_{0:09d}")
+                if cfg.eval_pretrained and cfg.eval_episodes > 0:  # no RNG of the run is touched
+                    pre = evaluate(GreedyQPolicy(q_net, device), cfg, cfg.eval_episodes)
+                    atomic_write_bytes(run_dir / "eval_pretrained.json", json.dumps(pre, indent=2).encode())
+                    for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
+                        writers["pretrain"].add_scalar(f"eval_greedy/{key}", pre[key], c["pretrain_steps"])
 
         # -- line 4-29: epsilon-greedy interaction, a training step every K interaction steps
         if c["phase"] == "rl" and not stop.requested:
@@ -680,7 +706,10 @@ def train(cfg: Config) -> dict[str, Any]:
             bar.close()
 
         # final checkpoint (also when stopped by a signal)
-        checkpoint(f"step_{c['global_step']:09d}" if c["phase"] == "rl" else f"{c['phase']}_{c['pretrain_steps']:09d}")
+        if c["phase"] == "rl":
+            checkpoint(f"step_{c['global_step']:09d}")
+        else:  # stopped by a signal before RL: "demos_..." < "pretrain_..." < "step_..."
+            checkpoint(f"{c['phase']}_{max(c['pretrain_steps'], c['demo_steps']):09d}")
     envs.close()
     stopped = stop.requested or c["train_steps"] < iterations
     summary: dict[str, Any] = {"run_dir": str(run_dir), "counters": dict(c), "stopped_early": stopped}
@@ -688,14 +717,8 @@ def train(cfg: Config) -> dict[str, Any]:
         atomic_torch_save({"net_config": q_net.config(), "state_dict": q_net.state_dict(),
                            "image_shape": list(cfg.image_shape), "frame_stack": cfg.frame_stack}, run_dir / "q_network.pt")
         if cfg.eval_episodes > 0:
-            from sono_mj.policies import ExpertPolicy, RandomPolicy
-
             t0 = time.perf_counter()
-            summary["eval"] = {
-                "greedy": evaluate(GreedyQPolicy(q_net, device), cfg, cfg.eval_episodes),
-                "random": evaluate(RandomPolicy(num_actions, seed=cfg.seed), cfg, cfg.eval_episodes),
-                "expert": evaluate(ExpertPolicy(), cfg, cfg.eval_episodes),
-            }
+            summary["eval"] = evaluate_baselines(q_net, cfg, device, cfg.eval_episodes)
             summary["eval_seconds"] = time.perf_counter() - t0
             for name, res in summary["eval"].items():
                 for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
