@@ -409,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("ROWS", "COLS"),
                         help="image shape of the baselines' environment (checkpoints use their own)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads for the Q-networks (0: torch's default)")
     parser.add_argument("--out", default="results/eval", help="output directory for table.md and table.json")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -423,7 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         policies.append((make_baseline(name), name, "baseline"))
     for spec in args.checkpoint:
         label, path = parse_checkpoint_spec(spec)
-        policy = load_checkpoint_policy(path, label=label, device=args.device)
+        policy = load_checkpoint_policy(path, label=label, device=args.device, threads=args.threads or None)
         policies.append((policy, "checkpoint", str(path)))
     if not policies:
         print("nothing to evaluate: give --policy or --checkpoint", file=sys.stderr)

@@ -64,9 +64,16 @@ class RandomPolicy:
 class QNetworkPolicy:
     """Greedy policy of a Q-network ``(B, frames, H, W) uint8 -> (B, actions)``."""
 
-    def __init__(self, network: Any, label: str = "SonoRL", env_kwargs: dict[str, Any] | None = None, device: str = "cpu") -> None:
+    def __init__(self, network: Any, label: str = "SonoRL", env_kwargs: dict[str, Any] | None = None, device: str = "cpu",
+                 threads: int | None = 1) -> None:
+        """``threads``: torch CPU threads for inference (process-wide; None leaves torch's
+        default). One is fastest for batch-1 forward passes and robust on a busy machine:
+        with two threads on two shared cores OpenMP's spin-waiting made a forward pass
+        take 0.25-0.35 s instead of 2.4 ms."""
         import torch
 
+        if threads is not None and str(device).startswith("cpu"):
+            torch.set_num_threads(int(threads))
         self.label = label
         self.env_kwargs = dict(env_kwargs or {})
         self.device = torch.device(device)
@@ -212,7 +219,7 @@ def _read_run_config(path: Path, device: str) -> dict[str, Any]:
     return config
 
 
-def load_checkpoint_policy(path: str | Path, label: str | None = None, device: str = "cpu") -> QNetworkPolicy:
+def load_checkpoint_policy(path: str | Path, label: str | None = None, device: str = "cpu", threads: int | None = 1) -> QNetworkPolicy:
     """A greedy :class:`QNetworkPolicy` from a checkpoint of ``train/``.
 
     ``path``: a run directory (its ``q_network.pt``, else ``checkpoints/latest``), a
@@ -241,7 +248,7 @@ def load_checkpoint_policy(path: str | Path, label: str | None = None, device: s
     if label is None:
         label = "SonoRL w/ conf" if config.get("conf") else ("SonoRL w/o conf" if "conf" in config else path.name)
     env_kwargs = _env_kwargs_from_config(config, int(getattr(network, "in_channels", 4)))
-    return QNetworkPolicy(network, label=label, env_kwargs=env_kwargs, device=device)
+    return QNetworkPolicy(network, label=label, env_kwargs=env_kwargs, device=device, threads=threads)
 
 
 def parse_checkpoint_spec(spec: str) -> tuple[str | None, str]:

@@ -367,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gif-colors", type=int, default=128)
     parser.add_argument("--no-confidence", action="store_true", help="skip the confidence maps")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads for the Q-network (0: torch's default)")
     parser.add_argument("--no-progress", action="store_true")
     return parser
 
@@ -378,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from eval.policy import load_checkpoint_policy, make_baseline
 
     if args.checkpoint:
-        policy = load_checkpoint_policy(args.checkpoint, device=args.device)
+        policy = load_checkpoint_policy(args.checkpoint, device=args.device, threads=args.threads or None)
     else:
         policy = make_baseline(args.policy or "expert")
     volumes = data_from_arguments(args)

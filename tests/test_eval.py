@@ -18,6 +18,20 @@ from sono_mj.pose import ProbePose, rotation_about
 COLUMNS = ("pose_improvement", "position_error_mm", "orientation_error_deg", "ssim", "steps")
 
 
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """Checkpoint policies set torch's CPU threads (process-wide); leave them as found."""
+    try:
+        import torch
+    except ImportError:
+        yield
+        return
+    before = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != before:
+        torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def volumes():
     """Two phantom 'test volumes' at 2 mm voxels (fast)."""
