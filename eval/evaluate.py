@@ -300,6 +300,23 @@ def _paper_row(label: str, stats: tuple[tuple[float, float] | None, ...], succes
     return "| " + " | ".join(cells) + " |"
 
 
+def _row_cells(label: str, s: dict[str, Any], prefix: Sequence[str] = ()) -> str:
+    """One Markdown row of a summary (see :func:`eval.metrics.summarise`)."""
+    if not s.get("cases"):
+        return "| " + " | ".join([*prefix, label, "(no case completed)", "", "", "", "", ""]) + " |"
+    cells = [
+        *prefix,
+        label,
+        _pm(s["pose_improvement"]["mean"], s["pose_improvement"]["std"], 2),
+        _pm(s["position_error_mm"]["mean"], s["position_error_mm"]["std"], 2),
+        _pm(s["orientation_error_deg"]["mean"], s["orientation_error_deg"]["std"], 2),
+        _pm(s["ssim"]["mean"], s["ssim"]["std"], 2),
+        f"{100 * s['success_rate']:.0f} % ({s['successes']}/{s['cases']})",
+        f"{s['steps']['mean']:.1f}",
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
 HEADER = "| Method | Δd + Δθ per step | Position error (mm) | Orientation error (°) | SSIM | Success rate | Steps |"
 RULE = "| --- | --- | --- | --- | --- | --- | --- |"
 
@@ -319,25 +336,7 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
         RULE,
     ]
     for row in evaluation.rows:
-        s = row.summary
-        if not s.get("cases"):
-            lines.append(f"| {row.label} | (no case completed) | | | | | |")
-            continue
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    row.label,
-                    _pm(s["pose_improvement"]["mean"], s["pose_improvement"]["std"], 2),
-                    _pm(s["position_error_mm"]["mean"], s["position_error_mm"]["std"], 2),
-                    _pm(s["orientation_error_deg"]["mean"], s["orientation_error_deg"]["std"], 2),
-                    _pm(s["ssim"]["mean"], s["ssim"]["std"], 2),
-                    f"{100 * s['success_rate']:.0f} % ({s['successes']}/{s['cases']})",
-                    f"{s['steps']['mean']:.1f}",
-                ]
-            )
-            + " |"
-        )
+        lines.append(_row_cells(row.label, row.summary))
     if paper_reference and p["setting"] in PAPER_TABLE:
         lines += ["", "For reference, the paper's Table I (real volumes, no robot):", "", HEADER, RULE]
         lines.append(_paper_row(*INTRA_OBSERVER))
@@ -346,6 +345,33 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
     skipped = [(r.label, s) for r in evaluation.rows for s in r.skipped]
     if skipped:
         lines += ["", "Skipped cases:", ""] + [f"- {label}: volume {s['volume_index']} case {s['case']}: {s['error']}" for label, s in skipped]
+    return "\n".join(lines) + "\n"
+
+
+def merged_table(tables: Sequence[dict[str, Any]], paper_reference: bool = True) -> str:
+    """The paper's Table I layout from several ``table.json`` contents (e.g. the intra-
+    and inter-patient evaluations, each with its own checkpoints): one block per setting."""
+    lines = [
+        "# Probe navigation towards the standard plane (Table I)",
+        "",
+        "Per setting: its test split, seeded starts, test-time termination; errors from the achieved "
+        "probe pose; success: < 10 mm and < 10°; mean ± sample standard deviation over the cases.",
+        "",
+        "| Setting | " + HEADER[2:],
+        "| --- " + RULE,
+    ]
+    if paper_reference:
+        lines.append(_paper_row(*INTRA_OBSERVER).replace("| ", "| -- | ", 1))
+    for table in tables:
+        p = table["protocol"]
+        where = f"{p['setting']} ({p['cases']} cases, robot {p['robot']})"
+        for row in table["rows"]:
+            lines.append(_row_cells(row["label"], row["summary"], prefix=[where]))
+        if paper_reference:
+            for entry in PAPER_TABLE.get(p["setting"], []):
+                lines.append(_paper_row(*entry).replace("| ", f"| {p['setting']} | ", 1))
+    sources = ", ".join(sorted({t["protocol"]["data"] for t in tables}))
+    lines += ["", f"Data: {sources}. Rows marked (paper): Li et al., ICRA 2021, real volumes, no robot."]
     return "\n".join(lines) + "\n"
 
 
@@ -412,11 +438,26 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads for the Q-networks (0: torch's default)")
     parser.add_argument("--out", default="results/eval", help="output directory for table.md and table.json")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                        help="only combine earlier outputs (directories or table.json files, e.g. the intra and "
+                        "inter evaluations) into one table in the paper's layout under --out")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.merge:
+        tables = []
+        for item in args.merge:
+            path = Path(item)
+            tables.append(json.loads((path / "table.json" if path.is_dir() else path).read_text()))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "table.md").write_text(merged_table(tables))
+        (out / "table.json").write_text(json.dumps({"tables": tables}, indent=2) + "\n")
+        print((out / "table.md").read_text())
+        print(f"wrote {out / 'table.md'} and {out / 'table.json'}", file=sys.stderr)
+        return 0
     policies: list[tuple[EvalPolicy, str, str]] = []
     # --policy alone: just those baselines; otherwise both baselines beside the checkpoints
     baselines = args.policy or ([] if args.no_baselines else ["random", "expert"])

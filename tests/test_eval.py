@@ -362,3 +362,14 @@ def test_render_cli_writes_video_gif_and_sheet(tmp_path, monkeypatch):
     assert len(list(iio.imiter(out))) == 4
     assert iio.imread(tmp_path / "r.gif", index=None).shape[:3] == (4, 176, 320)
     assert iio.imread(tmp_path / "s.png").shape[1] > 2 * 320
+
+
+def test_merge_puts_settings_in_one_table(baseline_eval, tmp_path):
+    import eval.evaluate as ev
+
+    write_outputs(baseline_eval, tmp_path / "a")
+    write_outputs(baseline_eval, tmp_path / "b")
+    assert ev.main(["--merge", str(tmp_path / "a"), str(tmp_path / "b" / "table.json"), "--out", str(tmp_path / "m")]) == 0
+    text = (tmp_path / "m" / "table.md").read_text()
+    assert text.count("| Expert (oracle) |") == 2 and text.count("SonoRL w/ conf (paper)") == 2
+    assert len(json.loads((tmp_path / "m" / "table.json").read_text())["tables"]) == 2
