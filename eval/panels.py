@@ -155,7 +155,7 @@ class RolloutFigure:
             ax.set_title("MuJoCo scene: iiwa, probe, patient; image plane (cyan), goal plane (green)", fontsize=self._fs)
             self.ax_scene = ax
             return
-        from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: F401  (registers 3d)
+        from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # (importing mplot3d registers "3d")
 
         ax = self.fig.add_subplot(cell, projection="3d", computed_zorder=False)
         self.ax_scene = ax
@@ -166,8 +166,6 @@ class RolloutFigure:
             Z = np.where(footprint[::step, ::step], Z, np.nan)
         ax.plot_surface(X * 1e3, Y * 1e3, Z * 1e3, color=SKIN, alpha=0.55, linewidth=0, antialiased=False,
                         shade=True, zorder=1, rcount=X.shape[0], ccount=X.shape[1])
-        from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
         goal_outline = plane_outline(self.goal, self.probe) * 1e3
         self.goal_plane = Poly3DCollection([goal_outline], facecolor=(*GOAL_PLANE, 0.35), edgecolor=GOAL_PLANE, linewidth=1.0, zorder=2)
         ax.add_collection3d(self.goal_plane)
