@@ -337,6 +337,10 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
     ]
     for row in evaluation.rows:
         lines.append(_row_cells(row.label, row.summary))
+    with_c = [(r.label, r.summary["confidence_change"]) for r in evaluation.rows if "confidence_change" in r.summary]
+    if with_c:
+        lines += ["", "Mean confidence change Δc per step (ROI mean of the confidence map): "
+                  + "; ".join(f"{label} {_pm(c['mean'], c['std'], 4)}" for label, c in with_c) + "."]
     if paper_reference and p["setting"] in PAPER_TABLE:
         lines += ["", "For reference, the paper's Table I (real volumes, no robot):", "", HEADER, RULE]
         lines.append(_paper_row(*INTRA_OBSERVER))
@@ -434,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--voxel-mm", type=float, default=0.5, help="cohort voxel size")
     parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("ROWS", "COLS"),
                         help="image shape of the baselines' environment (checkpoints use their own)")
+    parser.add_argument("--confidence", action="store_true",
+                        help="also compute the ROI confidence per step and report the mean Δc per step")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads for the Q-networks (0: torch's default)")
     parser.add_argument("--out", default="results/eval", help="output directory for table.md and table.json")
@@ -470,7 +476,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not policies:
         print("nothing to evaluate: give --policy or --checkpoint", file=sys.stderr)
         return 2
-    env_kwargs = {"image_shape": tuple(args.image_size)} if args.image_size else {}
+    env_kwargs: dict[str, Any] = {"image_shape": tuple(args.image_size)} if args.image_size else {}
+    if args.confidence:
+        env_kwargs["confidence"] = True
     evaluation = evaluate(
         policies,
         setting=args.setting,

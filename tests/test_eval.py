@@ -373,3 +373,12 @@ def test_merge_puts_settings_in_one_table(baseline_eval, tmp_path):
     text = (tmp_path / "m" / "table.md").read_text()
     assert text.count("| Expert (oracle) |") == 2 and text.count("SonoRL w/ conf (paper)") == 2
     assert len(json.loads((tmp_path / "m" / "table.json").read_text())["tables"]) == 2
+
+
+def test_confidence_change_is_reported_when_computed(volumes):
+    result = evaluate([(ExpertPolicy(), "expert", "baseline")], volumes=volumes, cases_per_volume=1, max_volumes=1,
+                      max_steps=5, progress=False, env_kwargs={"confidence": True})
+    c = result.rows[0].summary["confidence_change"]
+    assert math.isfinite(c["mean"]) and c["std"] == 0.0
+    assert result.rows[0].cases[0].mean_confidence_change is not None
+    assert "Mean confidence change Δc per step" in markdown_table(result)
