@@ -229,6 +229,9 @@ def record_rollout(
             value = info.get(key)
             if value is not None and np.ndim(value) == 0:
                 extra[label] = fmt.format(float(value))
+        q = getattr(policy, "last_q", None)  # a Q-network policy: the values behind this step's action
+        if action is not None and q is not None:
+            extra["Q"] = f"{float(np.max(q)):+.2f} (2nd {float(np.sort(q)[-2]):+.2f})"
         view = StepView(
             step=int(info.get("step", 0)),
             image=base.image,
