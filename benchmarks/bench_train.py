@@ -3,7 +3,9 @@
 ``python -m benchmarks.bench_train [--quick]`` prints the figures as JSON. Figures:
 
 * ``train_updates_per_s_150_b32``: DQN training steps per second (SonoNet-16, 150 x 150,
-  4 frames, batch 32: online forward + backward + Adam step + target forward), median;
+  4 frames, batch 32: online forward + backward + Adam step + target forward), median,
+  with torch's default threads (``_1thread``: one thread; on a shared machine the
+  multi-threaded figure drops sharply whenever another process takes a core);
   ``train_update_gflops_150_b32`` the arithmetic per step, ``train_update_gflop_per_s`` the
   rate reached and ``train_fraction_of_matmul_peak`` that rate over a large fp32 matmul's
   (this machine's practical peak);
@@ -141,6 +143,9 @@ def run(quick: bool = False) -> dict:
     from train.replay import ReplayMemory
 
     threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    ups150_1t, _ = _update_rate((150, 150), 1.0, 2 if quick else 5)
+    torch.set_num_threads(threads)
     ups150, gflop150 = _update_rate((150, 150), 1.0, 3 if quick else 10)
     ups64, gflop64 = _update_rate((64, 64), 0.5, 5 if quick else 20)
     peak = _matmul_gflop_per_s()
@@ -148,6 +153,7 @@ def run(quick: bool = False) -> dict:
     figures: dict = {
         "train_torch_threads": threads,
         "train_updates_per_s_150_b32": ups150,
+        "train_updates_per_s_150_b32_1thread": ups150_1t,
         "train_update_gflops_150_b32": gflop150,
         "train_update_gflop_per_s": ups150 * gflop150,
         "train_matmul_gflop_per_s": peak,
