@@ -31,17 +31,10 @@ import numpy as np
 
 
 def _volume():
+    from sono_mj.phantom import curved_back
     from sono_mj.surface import extract_surface
-    from sono_mj.volume import Volume
 
-    shape, spacing, origin = (110, 150, 70), 1e-3, np.array([-0.05, 0.10, 0.02])
-    x = origin[0] + spacing * np.arange(shape[0])
-    y = origin[1] + spacing * np.arange(shape[1])
-    z = origin[2] + spacing * np.arange(shape[2])
-    xc, yc = x - x.mean(), y - y.mean()
-    skin = origin[2] + 0.055 + 0.008 * np.cos(xc / 0.045)[:, None] - 0.004 * (yc / 0.075)[None, :] ** 2
-    data = np.where(z[None, None, :] <= skin[:, :, None], 120, 0).astype(np.uint8)
-    volume = Volume(data, spacing=np.full(3, spacing), origin=origin, name="bench-back")
+    volume = curved_back()
     return volume, extract_surface(volume)
 
 

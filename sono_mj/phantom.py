@@ -72,6 +72,17 @@ def make_phantom(voxel_mm: float = 1.0, seed: int = 0) -> Volume:
     )
 
 
+def curved_back(shape: tuple[int, int, int] = (110, 150, 70), spacing: float = 1e-3, origin=(-0.05, 0.10, 0.02)) -> Volume:
+    """A featureless prone back for robot tests: uniform tissue (gray 120) under the skin
+    ``z = 55 mm + 8 mm cos(x / 45 mm) - 4 mm (y / 75 mm)^2`` (x, y about the volume centre)."""
+    origin = np.asarray(origin, dtype=float)
+    x, y, z = (origin[a] + spacing * np.arange(shape[a]) for a in range(3))
+    xc, yc = x - x.mean(), y - y.mean()
+    skin = origin[2] + 0.055 + 0.008 * np.cos(xc / 0.045)[:, None] - 0.004 * (yc / 0.075)[None, :] ** 2
+    data = np.where(z[None, None, :] <= skin[:, :, None], 120, 0).astype(np.uint8)
+    return Volume(data, spacing=np.full(3, spacing), origin=origin, name="curved-back")
+
+
 def phantom_volumes(count: int = 2, voxel_mm: float = 1.0) -> list[Volume]:
     """``count`` phantoms with different texture seeds."""
     return [make_phantom(voxel_mm=voxel_mm, seed=s) for s in range(count)]

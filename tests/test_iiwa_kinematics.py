@@ -15,19 +15,7 @@ from sono_mj.robot.control import FastSurface, min_jerk
 from sono_mj.robot.kinematics import DH_D, JOINT_LIMITS, forward_kinematics, joint_frames
 from sono_mj.robot.scene import IIWA_XML, PROBE_XML, build_scene, default_base_pose
 from sono_mj.surface import extract_surface
-from sono_mj.volume import Volume
-
-
-def curved_back(shape=(110, 150, 70), spacing=1e-3, origin=(-0.05, 0.10, 0.02)) -> Volume:
-    """A prone back: z = 55 mm + 8 mm cos(x / 45 mm) - 4 mm (y / 75 mm)^2, tissue below."""
-    origin = np.asarray(origin)
-    x = origin[0] + spacing * np.arange(shape[0])
-    y = origin[1] + spacing * np.arange(shape[1])
-    z = origin[2] + spacing * np.arange(shape[2])
-    xc, yc = x - x.mean(), y - y.mean()
-    skin = origin[2] + 0.055 + 0.008 * np.cos(xc / 0.045)[:, None] - 0.004 * (yc / 0.075)[None, :] ** 2
-    data = np.where(z[None, None, :] <= skin[:, :, None], 120, 0).astype(np.uint8)
-    return Volume(data, spacing=np.full(3, spacing), origin=origin, name="curved-back")
+from sono_mj.phantom import curved_back  # noqa: F401  (re-exported for the other iiwa tests)
 
 
 def test_mjcf_flange_matches_dh_over_random_configurations():
