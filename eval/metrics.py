@@ -30,10 +30,11 @@ import numpy as np
 from skimage.metrics import structural_similarity
 
 from sono_mj.pose import ProbePose, pose_errors
+from sono_mj.task import TaskConfig
 
 #: The paper's success thresholds.
-SUCCESS_MM = 10.0
-SUCCESS_DEG = 10.0
+SUCCESS_MM = TaskConfig.success_mm  # the task's own criterion, one definition
+SUCCESS_DEG = TaskConfig.success_deg
 
 #: Columns summarised as mean +- std, in the table's order.
 MEAN_STD_COLUMNS = ("pose_improvement", "position_error_mm", "orientation_error_deg", "ssim", "steps")
