@@ -38,7 +38,6 @@ import argparse
 import copy
 import json
 import math
-import os
 import random
 import signal
 import sys

@@ -460,8 +460,12 @@ class IiwaBackend:
 
         Returns (unstable, longest contact loss in s); contact is sampled every ``chunk`` steps.
         """
+        run, longest = self._step_watching_contact(steps, 0, 0)
+        return self._unstable(), longest * self.chunk * self.model.opt.timestep
+
+    def _step_watching_contact(self, steps: int, run: int, longest: int) -> tuple[int, int]:
+        """``steps`` physics steps in chunks; (current, longest) runs of chunks without tip contact."""
         m, d, ch, touch = self.model, self.data, self.chunk, self.ctrl.touch
-        run = longest = 0
         for _ in range(0, steps, ch):
             mujoco.mj_step(m, d, nstep=ch)
             if d.sensordata[touch] <= 0.0:
@@ -469,7 +473,7 @@ class IiwaBackend:
                 longest = max(longest, run)
             else:
                 run = 0
-        return self._unstable(), longest * ch * m.opt.timestep
+        return run, longest
 
     def _probe_still(self) -> bool:
         """Probe face slower than ``settle_speed`` (m/s) and ``10 settle_speed`` (rad/s)."""
@@ -572,7 +576,6 @@ class IiwaBackend:
         dp = goal.position - start.position
         quat = np.empty(4)
         site_pos = d.site_xpos[ctrl.site]
-        touch = ctrl.touch
         run = longest = 0
         k = 0
         while k < n_move + n_settle + n_extra:
@@ -598,13 +601,7 @@ class IiwaBackend:
                     break
                 e_n = min(max(float(normal @ (site_pos - goal.position)) - lift1, -FLOAT_DOWN), FLOAT_UP)
                 ctrl.set_joint_reference(qb + e_n * dq_n)
-            for _ in range(0, every, ch):
-                mujoco.mj_step(m, d, nstep=ch)
-                if d.sensordata[touch] <= 0.0:
-                    run += 1
-                    longest = max(longest, run)
-                else:
-                    run = 0
+            run, longest = self._step_watching_contact(every, run, longest)
             k += every
         return self._unstable(), longest * ch * dt
 
