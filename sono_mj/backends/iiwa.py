@@ -210,6 +210,7 @@ class IiwaBackend:
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         self._cache.move_to_end(key)
+        self._goal = volume.goal
         self._activate(scene, fast)
 
     def _activate(self, scene: _Scene, fast: FastSurface) -> None:
@@ -362,6 +363,8 @@ class IiwaBackend:
             if res.converged and not self._collides(res.q):
                 best = res
                 break
+        if best.converged:
+            best = self._wrist_for_goal(target, start, best)
         status = self._failure_status(start, best)
         d = self.data
         mujoco.mj_resetDataKeyframe(self.model, d, self.model.key("home").id)
@@ -379,6 +382,42 @@ class IiwaBackend:
         if status == "ok":
             self._save_valid()
         return self._result(start, status, best, lost)
+
+    def _q7_to_goal(self, q7: float, start: ProbePose) -> float:
+        """Joint 7 after turning the probe from ``start``'s heading to the goal's the short way."""
+        goal = getattr(self, "_goal", None)
+        if goal is None:
+            return q7
+        hs = np.arctan2(start.x_axis[1], start.x_axis[0])
+        hg = np.arctan2(goal.x_axis[1], goal.x_axis[0])
+        return q7 + float(np.angle(np.exp(1j * (hg - hs)))) * self._heading_sign
+
+    def _wrist_for_goal(self, target: ProbePose, start: ProbePose, res: IKResult) -> IKResult:
+        """Pick the wrist configuration from which the goal's heading is reachable.
+
+        Joint 7 turns +-175 deg: from some start headings the short way to the goal's
+        heading passes its stop. The wrist-flipped configuration (q5 + pi, -q6, q7 + pi,
+        reached with the elbow turned) gives the same probe pose with joint 7 half a turn
+        away; it is used when it keeps joint 7 clear of its stop on the way to the goal and
+        the normal one does not.
+        """
+        hi = self.model.jnt_range[6, 1] - 0.15
+        if abs(self._q7_to_goal(res.q[6], start)) <= hi:
+            return res
+        best, best_margin = res, -np.inf
+        lo_r, hi_r = self.model.jnt_range[:7, 0], self.model.jnt_range[:7, 1]
+        for q3, q5 in ((0.9, 2.6), (-0.9, -2.6), (0.9, -2.6), (-0.9, 2.6), (2.0, 1.6), (-2.0, -1.6)):
+            for dq7 in (np.pi, -np.pi):
+                q0 = res.q.copy()
+                q0[2], q0[4], q0[5] = q3, q5, -res.q[5]
+                q0[6] = np.clip(res.q[6] + dq7, lo_r[6] + 0.05, hi_r[6] - 0.05)
+                alt = self.ik.solve(target, q0, q_posture=q0, max_iters=300, dt=0.1)
+                if not alt.converged or self._collides(alt.q) or abs(self._q7_to_goal(alt.q[6], start)) > hi:
+                    continue
+                margin = float(np.min(np.minimum(alt.q - lo_r, hi_r - alt.q)))
+                if margin > best_margin:
+                    best, best_margin = alt, margin
+        return best
 
     def move(self, commanded: ProbePose) -> MoveResult:
         """Move the probe to ``commanded`` (on the skin) through IK and physics; see the module rules."""
