@@ -217,6 +217,16 @@ def _add_lines(T: np.ndarray, I: np.ndarray, J: np.ndarray, centre: np.ndarray, 
         T[ii[valid], jj[valid], k[valid]] += w[valid]
 
 
+def _fill_depth_band(T: np.ndarray, kk: np.ndarray, lo: np.ndarray, hi: np.ndarray, value: float) -> None:
+    """Set ``T[i, j, k] = value`` where ``lo[i, j] < k < hi[i, j]`` (voxel units), in place."""
+    kmin = int(max(0, np.floor(np.min(lo))))
+    kmax = int(min(T.shape[2], np.ceil(np.max(hi)) + 1))
+    if kmax > kmin:
+        kz = kk[kmin:kmax]
+        mask = (kz[None, None, :] > lo[:, :, None]) & (kz[None, None, :] < hi[:, :, None])
+        T[:, :, kmin:kmax][mask] = value
+
+
 def render(inp: RenderInputs, slab: int = 16) -> np.ndarray:
     """The uint8 volume of ``inp`` (see the module docstring), computed in slabs along y."""
     nx, ny, nz = inp.shape
@@ -295,26 +305,14 @@ def render(inp: RenderInputs, slab: int = 16) -> np.ndarray:
             dk = (dura[i0:i1] - inp.z0) / dz
             lo = np.where(canal[i0:i1], bk[i0:i1] + 1.5, np.inf)
             hi = np.where(canal[i0:i1], dk - 1.0, -np.inf)
-            kmin = int(max(0, np.floor(np.min(lo))))
-            kmax = int(min(nz, np.ceil(np.max(hi)) + 1))
-            if kmax > kmin:
-                kz = kk[kmin:kmax]
-                mask = (kz[None, None, :] > lo[:, :, None]) & (kz[None, None, :] < hi[:, :, None])
-                sub = T[i0:i1, :, kmin:kmax]
-                sub[mask] = CSF_ECHO
+            _fill_depth_band(T[i0:i1], kk, lo, hi, CSF_ECHO)
             # epidural fat between the flavum and the dura
             lf = inp.lf_z[i0:i1, sl]
             both = canal[i0:i1] & np.isfinite(lf)
             if both.any():
                 lo = np.where(both, dk + 1.0, np.inf)
                 hi = np.where(both, (lf - inp.z0) / dz - 1.0, -np.inf)
-                kmin = int(max(0, np.floor(np.min(lo))))
-                kmax = int(min(nz, np.ceil(np.max(hi)) + 1))
-                if kmax > kmin:
-                    kz = kk[kmin:kmax]
-                    mask = (kz[None, None, :] > lo[:, :, None]) & (kz[None, None, :] < hi[:, :, None])
-                    sub = T[i0:i1, :, kmin:kmax]
-                    sub[mask] = EPIDURAL_ECHO
+                _fill_depth_band(T[i0:i1], kk, lo, hi, EPIDURAL_ECHO)
 
         # bone: diffuse echo in T, coherent echo B
         has_bone = np.isfinite(bk)
