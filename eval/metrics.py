@@ -32,10 +32,6 @@ from skimage.metrics import structural_similarity
 from sono_mj.pose import ProbePose, pose_errors
 from sono_mj.task import TaskConfig
 
-#: The paper's success thresholds.
-SUCCESS_MM = TaskConfig.success_mm  # the task's own criterion, one definition
-SUCCESS_DEG = TaskConfig.success_deg
-
 #: Columns summarised as mean +- std, in the table's order.
 MEAN_STD_COLUMNS = ("pose_improvement", "position_error_mm", "orientation_error_deg", "ssim", "steps")
 
@@ -66,7 +62,7 @@ def final_pose_errors(achieved: ProbePose, goal: ProbePose) -> tuple[float, floa
 
 def is_success(position_error_mm: float, orientation_error_deg: float) -> bool:
     """The paper's criterion: final error < 10 mm and < 10 deg."""
-    return bool(position_error_mm < SUCCESS_MM and orientation_error_deg < SUCCESS_DEG)
+    return TaskConfig().succeeded(position_error_mm, orientation_error_deg)
 
 
 @dataclass

@@ -255,7 +255,7 @@ class ProbeNavEnv(gym.Env):
             "step_size_mm": task.d_step * 1e3,  # type: ignore[union-attr]
             "step_size_deg": float(np.rad2deg(task.theta_step)),  # type: ignore[union-attr]
             "confidence": self._confidence_value if self.confidence else None,
-            "is_success": task.is_success(achieved),  # type: ignore[union-attr]
+            "is_success": task.config.succeeded(d * 1e3, float(np.rad2deg(theta))),  # type: ignore[union-attr]
             "event": event,
             "move_status": result.status,
             "delta_d": terms[0],

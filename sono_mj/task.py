@@ -94,6 +94,10 @@ class TaskConfig:
     start_x: tuple[float, float] = (0.3, 0.7)  # fractions of the volume's x extent (W)
     start_y: tuple[float, float] = (0.2, 0.8)  # fractions of the y extent (L)
 
+    def succeeded(self, position_error_mm: float, orientation_error_deg: float) -> bool:
+        """The paper's success criterion: final error < 10 mm and < 10 deg."""
+        return bool(position_error_mm < self.success_mm and orientation_error_deg < self.success_deg)
+
     def __post_init__(self) -> None:
         if self.mode not in ("train", "test"):
             raise ConfigurationError(f"task mode must be 'train' or 'test', got {self.mode!r}")
@@ -267,7 +271,7 @@ class NavigationTask:
 
     def is_success(self, pose: ProbePose) -> bool:
         d, t = self.errors(pose)
-        return d * 1e3 < self.config.success_mm and np.rad2deg(t) < self.config.success_deg
+        return self.config.succeeded(d * 1e3, float(np.rad2deg(t)))
 
     def complete(
         self,
