@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sono_mj import policies
 from sono_mj.task import NUM_ACTIONS
 
 
@@ -32,33 +33,35 @@ class EvalPolicy(Protocol):
 
 
 class ExpertPolicy:
-    """The oracle that knows the goal: maximises the one-step ``delta d + delta theta``."""
+    """The oracle that knows the goal (:class:`sono_mj.policies.ExpertPolicy`), labelled."""
 
     def __init__(self, label: str = "Expert (oracle)") -> None:
         self.label = label
         self.env_kwargs: dict[str, Any] = {}
+        self._policy = policies.ExpertPolicy()
 
     def reset(self, seed: int) -> None:
         pass
 
     def act(self, obs: np.ndarray, env: Any) -> int:
-        return int(env.unwrapped.expert_action())
+        return int(self._policy(obs, env))
 
 
 class RandomPolicy:
-    """Uniform random actions; ``reset(seed)`` makes every case reproducible."""
+    """Uniform random actions (:class:`sono_mj.policies.RandomPolicy`); ``reset(seed)``
+    makes every case reproducible."""
 
     def __init__(self, label: str = "Random", num_actions: int = NUM_ACTIONS) -> None:
         self.label = label
         self.env_kwargs: dict[str, Any] = {}
         self.num_actions = int(num_actions)
-        self.rng = np.random.default_rng(0)
+        self._policy = policies.RandomPolicy(self.num_actions, seed=0)
 
     def reset(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
+        self._policy = policies.RandomPolicy(self.num_actions, seed=seed)
 
     def act(self, obs: np.ndarray, env: Any) -> int:
-        return int(self.rng.integers(self.num_actions))
+        return int(self._policy(obs, env))
 
 
 class QNetworkPolicy:
