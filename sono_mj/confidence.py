@@ -23,13 +23,14 @@ edges of weight >= 1e-5), has the same sparsity for every image of a given shape
 only its values change from frame to frame. :class:`ConfidenceMapSolver` therefore
 builds, once per image shape, a nested-dissection ordering of the pixel grid (a
 geometric one: recursively cut the larger side of the rectangle with a one-pixel line,
-which separates an 8-connected grid), the lower-triangular pattern of the permuted
-matrix and the symbolic Cholesky factorisation; each image then costs a vectorised
-weight computation, one gather into the fixed pattern, a numeric supernodal Cholesky
-factorisation ``P L_UU P^T = R R^T`` and two triangular solves. The factorisation is
-CHOLMOD's (through ``cvxopt``) when that package is importable; otherwise SciPy's
-SuperLU with the same ordering and diagonal pivoting, which gives the same solution
-to rounding but is slower (see ``docs/confidence.md``).
+which separates an 8-connected grid; the lines and the leaf boxes are the supernodes),
+the lower-triangular pattern of the permuted matrix and the symbolic analysis of a
+multifrontal Cholesky factorisation (:mod:`sono_mj.multifrontal`); each image then costs
+a vectorised weight computation, one gather into the fixed pattern, the numeric
+factorisation ``P L_UU P^T = R R^T`` (compiled, the two halves below the top separator
+on the two cores) and two triangular solves. Without numba, SciPy's SuperLU with the
+same ordering and diagonal pivoting gives the same solution to rounding, several times
+slower (see ``docs/confidence.md``).
 
 Degenerate inputs have a defined result: a constant or all-zero image (probe off the
 patient) gives ``x = 0`` everywhere, so vertical edges weigh ``1 + 1e-5`` and
@@ -47,10 +48,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numba import njit
 
 from sono_mj.exceptions import ConfidenceError
 
-__all__ = ["ConfidenceMapSolver", "confidence_map", "nested_dissection_order", "roi_slices", "ROI_SHAPE", "ROI_REFERENCE_IMAGE"]
+__all__ = ["ConfidenceMapSolver", "confidence_map", "nested_dissection", "roi_slices", "ROI_SHAPE", "ROI_REFERENCE_IMAGE"]
 
 #: The paper's ROI (rows, columns) on its 150 x 150 image.
 ROI_SHAPE = (110, 90)
@@ -60,16 +62,9 @@ ROI_REFERENCE_IMAGE = (150, 150)
 _EPS = float(np.finfo(np.float64).eps)
 _WEIGHT_FLOOR = 1e-5
 _MODES = ("exact",)
-_ND_LEAF = 4  # nested-dissection leaf side (px); 4 measured fastest with CHOLMOD (docs/confidence.md)
+_ND_LEAF = 4  # nested-dissection leaf side (px); measured fastest (docs/confidence.md)
 
-try:  # CHOLMOD (supernodal Cholesky with symbolic reuse), bundled by cvxopt wheels.
-    from cvxopt import cholmod as _cholmod
-    from cvxopt import matrix as _cvx_matrix
-    from cvxopt import spmatrix as _cvx_spmatrix
-
-    _HAVE_CHOLMOD = True
-except ImportError:  # pragma: no cover - exercised only without cvxopt
-    _HAVE_CHOLMOD = False
+from sono_mj.multifrontal import MultifrontalCholesky, NotPositiveDefiniteError
 
 
 def roi_slices(shape: tuple[int, int]) -> tuple[slice, slice]:
@@ -99,14 +94,18 @@ def roi_slices(shape: tuple[int, int]) -> tuple[slice, slice]:
     return slice(r0, r0 + rh), slice(c0, c0 + rw)
 
 
-def nested_dissection_order(rows: int, cols: int, leaf: int = 4) -> np.ndarray:
+def nested_dissection(rows: int, cols: int, leaf: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Geometric nested-dissection ordering of a ``rows x cols`` 8-connected grid.
 
     Node ``(i, j)`` has the row-major id ``i * cols + j``. A rectangle is cut across its
     longer side by a one-node line (which separates an 8-connected grid); the two
     halves are ordered first, recursively, and the separator last. Rectangles with
-    at most ``leaf**2`` nodes are ordered row-major. Returns ``perm`` with
-    ``perm[k]`` = the id of the k-th node eliminated.
+    at most ``leaf**2`` nodes are ordered row-major.
+
+    Returns:
+        ``(order, supernodes)``: ``order[k]`` is the id of the k-th node eliminated;
+        ``supernodes`` the increasing boundaries (``0 .. rows*cols``) of the blocks of
+        consecutive positions that form one separator line or one leaf box.
     """
     out: list[np.ndarray] = []
     stack: list[tuple[int, int, int, int, bool]] = [(0, rows, 0, cols, False)]
@@ -137,8 +136,9 @@ def nested_dissection_order(rows: int, cols: int, leaf: int = 4) -> np.ndarray:
             m = (i0 + i1) // 2
             stack.append((m + 1, i1, j0, j1, False))
             stack.append((i0, m, j0, j1, False))
-    perm = np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
-    return perm.astype(np.int64)
+    order = np.concatenate(out).astype(np.int64) if out else np.zeros(0, dtype=np.int64)
+    supernodes = np.concatenate([[0], np.cumsum([b.size for b in out])]).astype(np.int64)
+    return order, supernodes
 
 
 def _validate(image: np.ndarray) -> np.ndarray:
@@ -160,31 +160,81 @@ def _validate(image: np.ndarray) -> np.ndarray:
     return x
 
 
-def _edge_weights(x: np.ndarray, alpha: float, beta: float, gamma: float):
-    """Edge weights of the 8-connected graph of the (raw, finite) image ``x``.
+@njit(cache=True, nogil=True)
+def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
+    """Fill the confidence system of the (raw, finite, h >= 3) image ``x``.
 
-    Returns ``(wv, wh, wd, wa)``: vertical ``(r, c)-(r+1, c)`` of shape (h-1, w),
-    horizontal ``(r, c)-(r, c+1)`` (h, w-1), diagonal ``(r, c)-(r+1, c+1)`` (h-1, w-1)
-    and anti-diagonal ``(r, c+1)-(r+1, c)`` (h-1, w-1); see the module docstring.
+    Writes ``data``, the lower-triangular CSC values of ``P L_UU P^T`` (``pos[v]`` is the
+    CSC position of value ``v`` of the layout ``[degrees (n) | vertical | horizontal |
+    diagonal | anti-diagonal]`` between unknowns), and ``b``, the right-hand side in
+    elimination order (``inv[u]`` is the position of unknown ``u``). Edge weights as in
+    the module docstring: vertical ``(r, c)-(r+1, c)``, horizontal ``(r, c)-(r, c+1)``,
+    diagonal ``(r, c)-(r+1, c+1)``, anti-diagonal ``(r, c+1)-(r+1, c)``.
     """
-    h = x.shape[0]
-    x = (x - x.min()) / (np.ptp(x) + _EPS)
-    depth = np.linspace(0.0, 1.0, h)
-    x = x * (1.0 - np.exp(-alpha * depth))[:, None]
-    sv = np.abs(x[1:, :] - x[:-1, :])
-    sh = np.abs(x[:, 1:] - x[:, :-1])
-    sd = np.abs(x[1:, 1:] - x[:-1, :-1])
-    sa = np.abs(x[1:, :-1] - x[:-1, 1:])
-    parts = (sv, sh, sd, sa)
-    m1 = max([0.0] + [float(p.max()) for p in parts if p.size])
-    den1 = m1 + _EPS
-    sv = sv / den1
-    sh = sh / den1 + gamma
-    sd = sd / den1 + gamma
-    sa = sa / den1 + gamma
-    m2 = max([0.0] + [float(p.max()) for p in (sv, sh, sd, sa) if p.size])
+    h, w = x.shape
+    nr = h - 2
+    n = nr * w
+    lo = x.min()
+    den0 = (x.max() - lo) + _EPS
+    y = np.empty((h, w))
+    for r in range(h):
+        att = 1.0 - np.exp(-alpha * (r / (h - 1)))
+        for c in range(w):
+            y[r, c] = (x[r, c] - lo) / den0 * att
+    mv = 0.0
+    mo = 0.0  # horizontal, diagonal and anti-diagonal share the +gamma
+    for r in range(h - 1):
+        for c in range(w):
+            mv = max(mv, abs(y[r + 1, c] - y[r, c]))
+    for r in range(h):
+        for c in range(w - 1):
+            mo = max(mo, abs(y[r, c + 1] - y[r, c]))
+    for r in range(h - 1):
+        for c in range(w - 1):
+            mo = max(mo, abs(y[r + 1, c + 1] - y[r, c]), abs(y[r + 1, c] - y[r, c + 1]))
+    den1 = max(mv, mo) + _EPS
+    m2 = mv / den1
+    if w > 1:
+        m2 = max(m2, mo / den1 + gamma)
     k = -beta / (m2 + _EPS)
-    return tuple(np.exp(k * p) + _WEIGHT_FLOOR for p in (sv, sh, sd, sa))
+    deg = np.zeros((h, w))
+    b[:] = 0.0
+    base_h = n + (nr - 1) * w
+    base_d = base_h + nr * (w - 1)
+    base_a = base_d + (nr - 1) * (w - 1)
+    for r in range(h - 1):
+        for c in range(w):
+            wt = np.exp(k * (abs(y[r + 1, c] - y[r, c]) / den1)) + _WEIGHT_FLOOR
+            deg[r, c] += wt
+            deg[r + 1, c] += wt
+            if r == 0:
+                b[inv[c]] += wt
+            elif r + 1 <= nr:
+                data[pos[n + (r - 1) * w + c]] = -wt
+    for r in range(h):
+        for c in range(w - 1):
+            wt = np.exp(k * (abs(y[r, c + 1] - y[r, c]) / den1 + gamma)) + _WEIGHT_FLOOR
+            deg[r, c] += wt
+            deg[r, c + 1] += wt
+            if 1 <= r <= nr:
+                data[pos[base_h + (r - 1) * (w - 1) + c]] = -wt
+    for r in range(h - 1):
+        for c in range(w - 1):
+            wd = np.exp(k * (abs(y[r + 1, c + 1] - y[r, c]) / den1 + gamma)) + _WEIGHT_FLOOR
+            wa = np.exp(k * (abs(y[r + 1, c] - y[r, c + 1]) / den1 + gamma)) + _WEIGHT_FLOOR
+            deg[r, c] += wd
+            deg[r + 1, c + 1] += wd
+            deg[r, c + 1] += wa
+            deg[r + 1, c] += wa
+            if r == 0:
+                b[inv[c + 1]] += wd
+                b[inv[c]] += wa
+            elif r + 1 <= nr:
+                data[pos[base_d + (r - 1) * (w - 1) + c]] = -wd
+                data[pos[base_a + (r - 1) * (w - 1) + c]] = -wa
+    for r in range(1, h - 1):
+        for c in range(w):
+            data[pos[(r - 1) * w + c]] = deg[r, c]
 
 
 @dataclass
@@ -194,14 +244,14 @@ class _GridSystem:
     shape: tuple[int, int]
     n: int  # unknowns, (h-2) * w
     order: np.ndarray  # order[k] = row-major unknown id eliminated k-th
-    gather: np.ndarray  # CSC data of the permuted lower triangle = values[gather]
-    indptr: np.ndarray
+    inv: np.ndarray  # inv[u] = elimination position of unknown u
+    pos: np.ndarray  # CSC position of each value of the _system_values layout
+    indptr: np.ndarray  # lower triangle of P A P^T, CSC
     indices: np.ndarray
     backend: str
-    _cvx_a: object = None
-    _cvx_f: object = None
+    _chol: "MultifrontalCholesky | None" = None
     _csc_full: sp.csc_matrix | None = None
-    _full_gather: np.ndarray | None = None
+    _full_map: np.ndarray | None = None  # full symmetric CSC data = lower data[_full_map]
 
     @classmethod
     def build(cls, shape: tuple[int, int], backend: str) -> "_GridSystem":
@@ -209,79 +259,55 @@ class _GridSystem:
         nr = h - 2
         n = nr * w
         ids = np.arange(n).reshape(nr, w)
-        # Value layout (built in ConfidenceMapSolver.__call__): [diag (n) | vertical | horizontal | diag | anti].
+        # Value layout of _system_values: [diag (n) | vertical | horizontal | diag | anti].
         blocks_i = [ids.ravel()]
         blocks_j = [ids.ravel()]
         blocks_i += [ids[:-1, :].ravel(), ids[:, :-1].ravel(), ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()]
         blocks_j += [ids[1:, :].ravel(), ids[:, 1:].ravel(), ids[1:, 1:].ravel(), ids[1:, :-1].ravel()]
         gi = np.concatenate(blocks_i)
         gj = np.concatenate(blocks_j)
-        order = nested_dissection_order(nr, w, _ND_LEAF)
+        order, supernodes = nested_dissection(nr, w, _ND_LEAF)
         inv = np.empty(n, dtype=np.int64)
         inv[order] = np.arange(n)
         pi, pj = inv[gi], inv[gj]
         row = np.maximum(pi, pj)  # lower triangle of P A P^T
         col = np.minimum(pi, pj)
-        src = np.arange(gi.size)
-        key = col * n + row
-        srt = np.argsort(key, kind="stable")
+        srt = np.argsort(col * n + row, kind="stable")
+        pos = np.empty(gi.size, dtype=np.int64)
+        pos[srt] = np.arange(gi.size)
         col_s, row_s = col[srt], row[srt]
         indptr = np.zeros(n + 1, dtype=np.int64)
         np.add.at(indptr, col_s + 1, 1)
         indptr = np.cumsum(indptr)
-        sysm = cls(shape=shape, n=n, order=order, gather=src[srt], indptr=indptr, indices=row_s, backend=backend)
-        if backend == "cholmod":
-            sysm._cvx_a = _cvx_spmatrix(
-                np.ones(sysm.gather.size), row_s.astype(int).tolist(), col_s.astype(int).tolist(), (n, n)
-            )
-            # spmatrix stores CCS sorted by (col, row), the order of ``gather``; check it once.
-            if not (np.array_equal(np.asarray(sysm._cvx_a.I, dtype=np.int64).ravel(), row_s)
-                    and np.array_equal(np.asarray(sysm._cvx_a.CCS[0], dtype=np.int64).ravel(), indptr)):
-                raise ConfidenceError(f"unexpected cvxopt storage order for the confidence system of shape {shape}")
-            _cholmod.options["supernodal"] = 2
-            _cholmod.options["postorder"] = True
-            ident = _cvx_matrix(np.arange(n, dtype=np.int64).tolist(), tc="i")
-            # Symbolic analysis on a representative SPD matrix with this pattern.
-            vals = np.full(sysm.gather.size, -1.0)
-            vals[np.flatnonzero(row_s == col_s)] = 10.0
-            sysm._cvx_a.V = _cvx_matrix(vals)
-            sysm._cvx_f = _cholmod.symbolic(sysm._cvx_a, p=ident)
+        sysm = cls(shape=shape, n=n, order=order, inv=inv, pos=pos, indptr=indptr, indices=row_s, backend=backend)
+        if backend == "multifrontal":
+            sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes)
         else:
             # Full symmetric CSC of P A P^T for SuperLU (natural column order).
-            fi = np.concatenate([row, col[row != col]])
-            fj = np.concatenate([col, row[row != col]])
-            fsrc = np.concatenate([src, src[row != col]])
-            fkey = fj * n + fi
-            fs = np.argsort(fkey, kind="stable")
+            lower = np.arange(row_s.size)
+            off = row_s != col_s
+            fi = np.concatenate([row_s, col_s[off]])
+            fj = np.concatenate([col_s, row_s[off]])
+            fsrc = np.concatenate([lower, lower[off]])
+            fs = np.argsort(fj * n + fi, kind="stable")
             fptr = np.zeros(n + 1, dtype=np.int64)
             np.add.at(fptr, fj[fs] + 1, 1)
             sysm._csc_full = sp.csc_matrix((np.ones(fs.size), fi[fs], np.cumsum(fptr)), shape=(n, n))
-            sysm._full_gather = fsrc[fs]
+            sysm._full_map = fsrc[fs]
         return sysm
 
-    def solve(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """Solve ``A x = rhs`` where ``A``'s entries are ``values`` in the build layout.
-
-        ``rhs`` and the result are in row-major unknown order.
-        """
-        b = rhs[self.order]
-        if self.backend == "cholmod":
-            self._cvx_a.V = _cvx_matrix(values[self.gather])
+    def solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Solve ``P A P^T y = b`` for the lower CSC values ``data``; ``b`` and ``y`` in elimination order."""
+        if self.backend == "multifrontal":
             try:
-                _cholmod.numeric(self._cvx_a, self._cvx_f)
-            except ArithmeticError as exc:  # pragma: no cover - SPD by construction
-                raise ConfidenceError(f"confidence system of shape {self.shape} is not positive definite") from exc
-            bb = _cvx_matrix(b)
-            _cholmod.solve(self._cvx_f, bb)
-            y = np.frombuffer(bb, dtype=np.float64)
-        else:
-            a = self._csc_full
-            a.data = values[self._full_gather]
-            lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-            y = lu.solve(b)
-        x = np.empty(self.n)
-        x[self.order] = y
-        return x
+                self._chol.factor(data)
+            except NotPositiveDefiniteError as exc:  # pragma: no cover - SPD by construction
+                raise ConfidenceError(f"confidence system of shape {self.shape}: {exc}") from exc
+            return self._chol.solve(b)
+        a = self._csc_full
+        a.data = data[self._full_map]
+        lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        return lu.solve(b)
 
 
 class ConfidenceMapSolver:
@@ -319,7 +345,9 @@ class ConfidenceMapSolver:
         self.beta = float(beta)
         self.gamma = float(gamma)
         self.mode = mode
-        self.backend = "cholmod" if _HAVE_CHOLMOD else "superlu"
+        #: "multifrontal" (sono_mj.multifrontal) or "superlu" (SciPy, same ordering; the slower
+        #: reference the benchmark and the tests compare against).
+        self.backend = "multifrontal"
         self._systems: dict[tuple[int, int], _GridSystem] = {}
         # The last image and its map: a step whose move was rejected (tilt limit) images
         # the same pose again, and an identical image has an identical map.
@@ -349,33 +377,12 @@ class ConfidenceMapSolver:
         out[0, :] = 1.0
         if h <= 2:
             return out
-        wv, wh, wd, wa = _edge_weights(x, self.alpha, self.beta, self.gamma)
-        # Weighted degree of every pixel (all 8 neighbours, seeds included).
-        deg = np.zeros((h, w))
-        deg[:-1, :] += wv
-        deg[1:, :] += wv
-        deg[:, :-1] += wh
-        deg[:, 1:] += wh
-        deg[:-1, :-1] += wd
-        deg[1:, 1:] += wd
-        deg[:-1, 1:] += wa
-        deg[1:, :-1] += wa
-        # Right-hand side: weights from the first unknown row (image row 1) to the source row.
-        rhs = np.zeros((h - 2, w))
-        rhs[0, :] += wv[0, :]
-        rhs[0, 1:] += wd[0, :]
-        rhs[0, :-1] += wa[0, :]
-        values = np.concatenate(
-            [
-                deg[1:-1].ravel(),
-                -wv[1:-1].ravel(),
-                -wh[1:-1].ravel(),
-                -wd[1:-1].ravel(),
-                -wa[1:-1].ravel(),
-            ]
-        )
-        sol = self._system((h, w)).solve(values, rhs.ravel())
-        out[1:-1, :] = np.clip(sol.reshape(h - 2, w), 0.0, 1.0)
+        sysm = self._system((h, w))
+        data = np.empty(sysm.indices.size)
+        b = np.empty(sysm.n)
+        _system_values(x, self.alpha, self.beta, self.gamma, sysm.pos, sysm.inv, data, b)
+        y = sysm.solve(data, b)
+        out[1:-1, :] = np.clip(y[sysm.inv], 0.0, 1.0).reshape(h - 2, w)
         self._last = (x, out.copy())
         return out
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sono_mj.confidence import ConfidenceMapSolver, confidence_map, nested_dissection_order, roi_slices
+from sono_mj.confidence import ConfidenceMapSolver, confidence_map, nested_dissection, roi_slices
 from sono_mj.exceptions import ConfidenceError
 
 monai_ucm = pytest.importorskip("monai.data.ultrasound_confidence_map")
@@ -212,8 +212,9 @@ def test_superlu_fallback_matches_monai():
 
 @pytest.mark.parametrize("shape", [(1, 1), (5, 3), (148, 150), (17, 2)])
 def test_nested_dissection_is_a_permutation(shape):
-    perm = nested_dissection_order(*shape)
+    perm, supernodes = nested_dissection(*shape)
     assert np.array_equal(np.sort(perm), np.arange(shape[0] * shape[1]))
+    assert supernodes[0] == 0 and supernodes[-1] == perm.size and np.all(np.diff(supernodes) >= 1)
 
 
 def test_repeated_image_reuses_the_last_map():
