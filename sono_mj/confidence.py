@@ -48,7 +48,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 from sono_mj.exceptions import ConfidenceError
 
@@ -160,6 +161,51 @@ def _validate(image: np.ndarray) -> np.ndarray:
     return x
 
 
+@intrinsic
+def _float_from_bits(typingctx, bits):
+    """Reinterpret an int64 as the float64 with those bits (LLVM bitcast, vectorisable)."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.float64))
+
+    return sig, codegen
+
+
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 split so that n * _LN2_HI is exact
+_LN2_LO = 1.90821492927058770002e-10
+
+
+@njit(cache=True, inline="always")
+def _exp_nonpositive(x):
+    """``exp(x)`` for ``x <= 0`` within about 1 ulp, in code the compiler can vectorise.
+
+    ``x = n ln2 + r`` with ``|r| <= ln2 / 2``; ``exp(r)`` by its Taylor series to ``r^13``
+    (truncation < 1e-17 relative); ``2^n`` built from its exponent bits. ``x`` below
+    -700 is taken as -700 (``exp(-700)`` ~ 1e-304): the weights add 1e-5 to it anyway.
+    libm's scalar ``exp`` made up half of the time of :func:`_system_values`.
+    """
+    x = max(x, -700.0)
+    n = np.floor(x * _LOG2E + 0.5)
+    r = (x - n * _LN2_HI) - n * _LN2_LO
+    p = 1.6059043836821613e-10  # 1/13!
+    p = p * r + 2.08767569878681e-09
+    p = p * r + 2.505210838544172e-08
+    p = p * r + 2.755731922398589e-07
+    p = p * r + 2.7557319223985893e-06
+    p = p * r + 2.48015873015873e-05
+    p = p * r + 0.0001984126984126984
+    p = p * r + 0.001388888888888889
+    p = p * r + 0.008333333333333333
+    p = p * r + 0.041666666666666664
+    p = p * r + 0.16666666666666666
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    return p * _float_from_bits((np.int64(n) + 1023) << 52)
+
+
 @njit(cache=True, nogil=True)
 def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
     """Fill the confidence system of the (raw, finite, h >= 3) image ``x``.
@@ -197,6 +243,23 @@ def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
     if w > 1:
         m2 = max(m2, mo / den1 + gamma)
     k = -beta / (m2 + _EPS)
+    # Weights in contiguous arrays first, so that the exponentials vectorise.
+    wv = np.empty((h - 1, w))
+    wh = np.empty((h, w - 1))
+    wd = np.empty((h - 1, w - 1))
+    wa = np.empty((h - 1, w - 1))
+    kd = k / den1
+    kg = k * gamma
+    for r in range(h - 1):
+        for c in range(w):
+            wv[r, c] = _exp_nonpositive(kd * abs(y[r + 1, c] - y[r, c])) + _WEIGHT_FLOOR
+    for r in range(h):
+        for c in range(w - 1):
+            wh[r, c] = _exp_nonpositive(kd * abs(y[r, c + 1] - y[r, c]) + kg) + _WEIGHT_FLOOR
+    for r in range(h - 1):
+        for c in range(w - 1):
+            wd[r, c] = _exp_nonpositive(kd * abs(y[r + 1, c + 1] - y[r, c]) + kg) + _WEIGHT_FLOOR
+            wa[r, c] = _exp_nonpositive(kd * abs(y[r + 1, c] - y[r, c + 1]) + kg) + _WEIGHT_FLOOR
     deg = np.zeros((h, w))
     b[:] = 0.0
     base_h = n + (nr - 1) * w
@@ -204,7 +267,7 @@ def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
     base_a = base_d + (nr - 1) * (w - 1)
     for r in range(h - 1):
         for c in range(w):
-            wt = np.exp(k * (abs(y[r + 1, c] - y[r, c]) / den1)) + _WEIGHT_FLOOR
+            wt = wv[r, c]
             deg[r, c] += wt
             deg[r + 1, c] += wt
             if r == 0:
@@ -213,25 +276,25 @@ def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
                 data[pos[n + (r - 1) * w + c]] = -wt
     for r in range(h):
         for c in range(w - 1):
-            wt = np.exp(k * (abs(y[r, c + 1] - y[r, c]) / den1 + gamma)) + _WEIGHT_FLOOR
+            wt = wh[r, c]
             deg[r, c] += wt
             deg[r, c + 1] += wt
             if 1 <= r <= nr:
                 data[pos[base_h + (r - 1) * (w - 1) + c]] = -wt
     for r in range(h - 1):
         for c in range(w - 1):
-            wd = np.exp(k * (abs(y[r + 1, c + 1] - y[r, c]) / den1 + gamma)) + _WEIGHT_FLOOR
-            wa = np.exp(k * (abs(y[r + 1, c] - y[r, c + 1]) / den1 + gamma)) + _WEIGHT_FLOOR
-            deg[r, c] += wd
-            deg[r + 1, c + 1] += wd
-            deg[r, c + 1] += wa
-            deg[r + 1, c] += wa
+            wdi = wd[r, c]
+            wai = wa[r, c]
+            deg[r, c] += wdi
+            deg[r + 1, c + 1] += wdi
+            deg[r, c + 1] += wai
+            deg[r + 1, c] += wai
             if r == 0:
-                b[inv[c + 1]] += wd
-                b[inv[c]] += wa
+                b[inv[c + 1]] += wdi
+                b[inv[c]] += wai
             elif r + 1 <= nr:
-                data[pos[base_d + (r - 1) * (w - 1) + c]] = -wd
-                data[pos[base_a + (r - 1) * (w - 1) + c]] = -wa
+                data[pos[base_d + (r - 1) * (w - 1) + c]] = -wdi
+                data[pos[base_a + (r - 1) * (w - 1) + c]] = -wai
     for r in range(1, h - 1):
         for c in range(w):
             data[pos[(r - 1) * w + c]] = deg[r, c]

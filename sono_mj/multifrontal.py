@@ -70,7 +70,7 @@ _BLAS_THREADS = ThreadpoolController()
 
 # Fronts whose partial factorisation costs fewer multiply-adds than this use the compiled
 # loops, larger ones LAPACK/BLAS (measured crossover, docs/confidence.md).
-_BLAS_MIN_WORK = 30_000.0
+_BLAS_MIN_WORK = 100_000.0
 # Below this many unknowns the two-thread split costs more than it saves.
 _PARALLEL_MIN_N = 2000
 
@@ -105,31 +105,67 @@ def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
 
 @njit(cache=True, nogil=True)
 def _partial_factor_loops(panel, block, m, s):
-    """The same as :func:`_partial_factor_blas` by right-looking column updates (small fronts)."""
+    """The same as :func:`_partial_factor_blas` in compiled loops (small fronts).
+
+    Right-looking, four columns at a time: the four are factored among themselves,
+    then every later column ``j`` gets their rank-4 update in one pass over its
+    contiguous storage (a quarter of the loop overhead of one column at a time).
+    """
     r = m - s
-    for k in range(s):
-        pk = panel[k * m: (k + 1) * m]
-        d = pk[k]
-        if not d > 0.0:
-            return k + 1
-        d = np.sqrt(d)
-        pk[k] = d
-        inv = 1.0 / d
-        tail = pk[k + 1: m]
-        for i in range(m - k - 1):
-            tail[i] *= inv
-        for j in range(k + 1, s):
-            lj = pk[j]
-            dst = panel[j * m + j: (j + 1) * m]
-            src = pk[j: m]
-            for i in range(m - j):
-                dst[i] -= lj * src[i]
-        for a in range(r):
-            la = pk[s + a]
-            dst = block[a * r + a: (a + 1) * r]
-            src = pk[s + a: m]
-            for i in range(r - a):
-                dst[i] -= la * src[i]
+    k0 = 0
+    while k0 < s:
+        kb = min(4, s - k0)
+        for k in range(k0, k0 + kb):
+            pk = panel[k * m: (k + 1) * m]
+            d = pk[k]
+            if not d > 0.0:
+                return k + 1
+            d = np.sqrt(d)
+            pk[k] = d
+            inv = 1.0 / d
+            tail = pk[k + 1: m]
+            for i in range(m - k - 1):
+                tail[i] *= inv
+            for j in range(k + 1, k0 + kb):
+                lj = pk[j]
+                dst = panel[j * m + j: (j + 1) * m]
+                src = pk[j: m]
+                for i in range(m - j):
+                    dst[i] -= lj * src[i]
+        j1 = k0 + kb
+        if kb == 4:
+            p0 = panel[k0 * m: (k0 + 1) * m]
+            p1 = panel[(k0 + 1) * m: (k0 + 2) * m]
+            p2 = panel[(k0 + 2) * m: (k0 + 3) * m]
+            p3 = panel[(k0 + 3) * m: (k0 + 4) * m]
+            for j in range(j1, m):
+                a0 = p0[j]
+                a1 = p1[j]
+                a2 = p2[j]
+                a3 = p3[j]
+                if j < s:
+                    dst = panel[j * m + j: (j + 1) * m]
+                else:
+                    dst = block[(j - s) * r + (j - s): (j - s + 1) * r]
+                s0 = p0[j: m]
+                s1 = p1[j: m]
+                s2 = p2[j: m]
+                s3 = p3[j: m]
+                for i in range(m - j):
+                    dst[i] -= a0 * s0[i] + a1 * s1[i] + a2 * s2[i] + a3 * s3[i]
+        else:
+            for k in range(k0, j1):
+                pk = panel[k * m: (k + 1) * m]
+                for j in range(j1, m):
+                    lj = pk[j]
+                    if j < s:
+                        dst = panel[j * m + j: (j + 1) * m]
+                    else:
+                        dst = block[(j - s) * r + (j - s): (j - s + 1) * r]
+                    src = pk[j: m]
+                    for i in range(m - j):
+                        dst[i] -= lj * src[i]
+        k0 += kb
     return 0
 
 
