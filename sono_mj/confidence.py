@@ -342,7 +342,8 @@ class _GridSystem:
         indptr = np.zeros(n + 1, dtype=np.int64)
         np.add.at(indptr, col_s + 1, 1)
         indptr = np.cumsum(indptr)
-        sysm = cls(shape=shape, n=n, order=order, inv=inv, pos=pos, indptr=indptr, indices=row_s, backend=backend)
+        sysm = cls(shape=shape, n=n, order=order, inv=inv.astype(np.int32), pos=pos.astype(np.int32), indptr=indptr,
+                   indices=row_s, backend=backend)
         if backend == "multifrontal":
             sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes)
         else:

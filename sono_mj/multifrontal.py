@@ -64,6 +64,10 @@ _dsyrk = ctypes.CFUNCTYPE(None, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp
     get_cython_function_address("scipy.linalg.cython_blas", "dsyrk")
 )
 
+# Reassociation and contraction (FMA) let the compiler vectorise sums; no 'nnan'/'ninf',
+# so a NaN pivot is still caught.
+_FAST = {"reassoc", "contract", "arcp", "nsz"}
+
 # One BLAS thread per calling thread while factoring: OpenBLAS serialises concurrent callers
 # that use its own thread pool, and its idle threads spin on the cores the solves need.
 _BLAS_THREADS = ThreadpoolController()
@@ -103,7 +107,7 @@ def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def _partial_factor_loops(panel, block, m, s):
     """The same as :func:`_partial_factor_blas` in compiled loops (small fronts).
 
@@ -169,7 +173,7 @@ def _partial_factor_loops(panel, block, m, s):
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def _assemble(data, indptr, orig_off, st, s, m, panel, block):
     """Zero the lower triangles of a front's panel and block, add A's columns ``st : st+s``."""
     r = m - s
@@ -181,7 +185,7 @@ def _assemble(data, indptr, orig_off, st, s, m, panel, block):
         panel[orig_off[e]] += data[e]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def _extend_add(t, child, rc, rel, run_ptr, run_b0, run_len, run_dst, panel, block, mp, sp_):
     """Add the update block ``child`` (rc x rc) of front ``t`` into its parent's front.
 
@@ -297,7 +301,7 @@ def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, r
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order)."""
     for t in range(lo, hi):
@@ -324,7 +328,7 @@ def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
             y[rows[i]] -= acc[i]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def _backward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """``y <- L^{-T} y`` restricted to the supernodes ``hi-1 .. lo`` (reverse order)."""
     for t in range(hi - 1, lo - 1, -1):
@@ -489,15 +493,15 @@ class MultifrontalCholesky:
         self._split = split
         self._ranges = ranges
         self._indptr = indptr
-        self._orig_off = orig_off
+        self._orig_off = orig_off.astype(np.int32)  # int32 indices: half the cache footprint
         self._sn = sn
         self._fr_ptr = fr_ptr
-        self._fronts = np.concatenate(fronts).astype(np.int64)
+        self._fronts = np.concatenate(fronts).astype(np.int32)
         self._parent = parent
         self._alloc_ptr = alloc_ptr
         self._alloc = alloc_order.astype(np.int64)
         self._rel_ptr = rel_ptr
-        self._rel = rel
+        self._rel = rel.astype(np.int32)
         self._run_ptr = run_ptr
         cat = lambda parts: np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)  # noqa: E731
         self._run_b0 = cat(run_b0)
@@ -543,6 +547,9 @@ class MultifrontalCholesky:
         data = np.ascontiguousarray(data, dtype=np.float64)
         if data.shape != (self.nnz,):
             raise ValueError(f"MultifrontalCholesky.factor: expected {self.nnz} values, got shape {data.shape}")
+        if not np.isfinite(data).all():
+            bad = int(np.flatnonzero(~np.isfinite(data))[0])
+            raise ValueError(f"MultifrontalCholesky.factor: value {bad} is {data[bad]} (values must be finite)")
         self._factored = False
         with _BLAS_THREADS.limit(limits=1, user_api="blas"):
             fail = self._factor_all(data)

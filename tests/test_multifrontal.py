@@ -192,6 +192,10 @@ def test_bad_input_raises():
     chol = MultifrontalCholesky(low.indptr, low.indices, supernodes)
     with pytest.raises(ValueError, match="expected"):
         chol.factor(low.data[:-1])
+    bad = low.data.copy()
+    bad[5] = np.nan
+    with pytest.raises(ValueError, match="value 5 is nan"):
+        chol.factor(bad)
     chol.factor(low.data)
     with pytest.raises(ValueError, match="expected shape"):
         chol.solve(np.ones(3))
