@@ -203,7 +203,7 @@ def test_solver_reuse_across_shapes():
     np.testing.assert_allclose(s2(a), ma, atol=1e-12)
 
 
-def test_superlu_fallback_matches_monai():
+def test_superlu_reference_matches_monai():
     img = bone_like((45, 38), np.random.default_rng(4))
     s = ConfidenceMapSolver()
     s.backend = "superlu"
