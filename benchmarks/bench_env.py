@@ -1,4 +1,4 @@
-"""Image sampling and robot-free environment throughput."""
+"""Image sampling and robot-free environment throughput, without and with the confidence reward."""
 
 from __future__ import annotations
 
@@ -49,6 +49,17 @@ def run(quick: bool = False) -> dict:
     step_ms = _median_ms(one_step, steps)
     figures["env_step_none_ms"] = step_ms
     figures["env_steps_per_s_none"] = 1e3 / step_ms
+    env.close()
+    # The same with the confidence-aware reward: one 150 x 150 confidence map per step.
+    env = gym.make("SonoMJ/ProbeNav-v0", volumes=[volume], robot="none", confidence=True)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    for _ in range(3):  # compile and set up the confidence solver outside the timing
+        one_step()
+    step_ms = _median_ms(one_step, steps // 4)
+    figures["env_step_none_confidence_ms"] = step_ms
+    figures["env_steps_per_s_none_confidence"] = 1e3 / step_ms
+    env.close()
     return figures
 
 
