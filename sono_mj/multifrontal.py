@@ -37,6 +37,7 @@ order, so BLAS sees it without copies and column ``j`` of ``F`` is a contiguous 
 from __future__ import annotations
 
 import ctypes
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -515,6 +516,7 @@ class MultifrontalCholesky:
         self._slots = [np.zeros(nsn + 1, dtype=np.int64) for _ in ranges]
         self._tmps = [np.zeros(max(int(r_all.max()), 1)) for _ in ranges]
         self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid = 0
         self._factored = False
 
     def __getstate__(self) -> dict:
@@ -523,8 +525,10 @@ class MultifrontalCholesky:
         return state
 
     def _in_worker(self, fn, *args):
-        if self._pool is None:
+        # A forked child inherits the executor but not its thread: make a new one there.
+        if self._pool is None or self._pool_pid != os.getpid():
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="multifrontal")
+            self._pool_pid = os.getpid()
         return self._pool.submit(fn, *args)
 
     def _factor_range(self, data: np.ndarray, i: int) -> int:

@@ -210,3 +210,35 @@ def test_pickles_without_its_thread_pool():
     clone = pickle.loads(pickle.dumps(chol))
     b = rng.normal(size=a.shape[0])
     np.testing.assert_array_equal(clone.solve(b), chol.solve(b))
+
+
+def test_a_forked_child_gets_its_own_worker_thread():
+    """After fork the inherited executor has no thread; the child must not wait on it forever."""
+    import multiprocessing as mp
+
+    rng = np.random.default_rng(8)
+    shape = (46, 50)
+    a = grid_laplacian(*shape, rng)
+    order, supernodes = nested_dissection(*shape)
+    chol = check_solves(a, order, supernodes, rng)  # the parent's pool exists now
+    assert chol.parallel
+    low = lower_csc(a, order)
+    b = rng.normal(size=a.shape[0])
+    chol.factor(low.data)
+    expected = chol.solve(b)
+    _FORKED["chol"] = chol  # reached through the forked memory image, not pickled
+    try:
+        with mp.get_context("fork").Pool(1) as pool:
+            got = pool.apply_async(_factor_and_solve_inherited, (low.data, b)).get(timeout=30)
+    finally:
+        _FORKED.clear()
+    np.testing.assert_array_equal(got, expected)
+
+
+_FORKED: dict = {}
+
+
+def _factor_and_solve_inherited(data, b):
+    chol = _FORKED["chol"]
+    chol.factor(data)
+    return chol.solve(b)
