@@ -368,7 +368,8 @@ class MultifrontalCholesky:
             dense and few.
         blas_min_work: fronts of fewer multiply-adds use compiled loops, the others BLAS.
         parallel: factor and solve the two subtrees under a two-child root in two
-            threads (when there are at least ``_PARALLEL_MIN_N`` unknowns).
+            threads (when there are at least ``_PARALLEL_MIN_N`` unknowns and the
+            process may run on two cores or more).
 
     Construction does the symbolic analysis (fronts, assembly tree, extend-add maps,
     storage); :meth:`factor` takes the values in the CSC order of ``indices`` and
@@ -468,7 +469,8 @@ class MultifrontalCholesky:
         # Two-way parallelism: the root's two subtrees are independent.
         roots = np.flatnonzero(parent < 0)
         split = None
-        if parallel and roots.size == 1 and len(children[roots[0]]) == 2 and n >= _PARALLEL_MIN_N:
+        two_cores = len(os.sched_getaffinity(0)) >= 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) >= 2
+        if parallel and two_cores and roots.size == 1 and len(children[roots[0]]) == 2 and n >= _PARALLEL_MIN_N:
             ca, cb = sorted(children[roots[0]])
             if first[ca] == 0 and first[cb] == ca + 1 and cb + 1 == roots[0] == nsn - 1:
                 split = (int(ca), int(cb), int(roots[0]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 
 import numpy as np
@@ -11,6 +12,9 @@ import scipy.sparse.linalg as spla
 
 from sono_mj.confidence import nested_dissection
 from sono_mj.multifrontal import MultifrontalCholesky, NotPositiveDefiniteError
+
+TWO_CORES = len(os.sched_getaffinity(0)) >= 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) >= 2
+needs_two_cores = pytest.mark.skipif(not TWO_CORES, reason="the two-thread split needs two cores")
 
 
 def grid_laplacian(rows: int, cols: int, rng: np.random.Generator, spread: float = 6.0) -> sp.csr_matrix:
@@ -63,6 +67,7 @@ def test_nested_dissection_grids_match_spsolve(shape):
     assert not chol.parallel  # too small to split
 
 
+@needs_two_cores
 def test_two_thread_split_matches_serial_and_repeats_bit_for_bit():
     rng = np.random.default_rng(7)
     shape = (46, 50)  # 2300 unknowns: above the split threshold
@@ -212,6 +217,7 @@ def test_pickles_without_its_thread_pool():
     np.testing.assert_array_equal(clone.solve(b), chol.solve(b))
 
 
+@needs_two_cores
 def test_a_forked_child_gets_its_own_worker_thread():
     """After fork the inherited executor has no thread; the child must not wait on it forever."""
     import multiprocessing as mp
