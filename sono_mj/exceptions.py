@@ -31,6 +31,10 @@ class ConfidenceError(SonoMJError, ValueError):
     """Bad input to the confidence-map computation (not 2-D, NaN/inf pixels)."""
 
 
+class NotPositiveDefiniteError(SonoMJError, ArithmeticError):
+    """A matrix handed to the sparse Cholesky factorisation is not positive definite."""
+
+
 class ConfigurationError(SonoMJError, ValueError):
     """An environment or training option has an invalid value."""
 

@@ -23,15 +23,25 @@ and a partial factorisation
     U_t = F22 - L21 L21^T,
 
 gives the columns ``S_t`` of ``L`` (``[L11; L21]``) and the update matrix ``U_t`` that the
-parent absorbs. Children's update matrices wait on a stack (post-order makes them the
-top entries when the parent is assembled). Only lower triangles are ever formed.
+parent absorbs. Only lower triangles are ever formed.
+
+Storage. Front ``t`` is split into its *panel*, the columns ``S_t`` (``F11`` and ``F21``),
+kept where they stay as part of ``L``, and its *update block* ``F22`` (``|R_t|^2``), kept on
+a stack. Both are allocated (zeroed, ``A``'s entries added) when the first supernode of
+``t``'s subtree comes up, outermost ancestor first; the blocks of the fronts on the path
+from the current supernode to the root are then the top of the stack, and a finished
+front adds ``U_t`` straight into its parent's panel and block, which lie just below.
+A panel of ``s`` columns is a row-major ``(s, m)`` buffer with ``P[j, i] = F[i, j]`` for
+``i >= j`` (``F`` column-major, as BLAS wants it; column ``j`` is a contiguous row), a
+block likewise ``(r, r)``.
 
 Solves run the same tree: ``L y = b`` in elimination order (per supernode: a triangular
 solve with ``L11``, then ``y[R_t] -= L21 y[S_t]``), ``L^T x = y`` in reverse.
 
-Storage convention of the kernels: a front of size ``m`` is a row-major ``(m, m)`` buffer
-``C`` with ``C[j, i] = F[i, j]`` for ``i >= j``, i.e. ``F`` in column-major (Fortran)
-order, so BLAS sees it without copies and column ``j`` of ``F`` is a contiguous row.
+Threads. Under a root with two children (nested dissection's top separator) the two
+subtrees share nothing until the root: the first is factored (and swept) on a worker
+thread while the caller does the second, each on its own stack; the root is assembled
+from both. Each subtree's arithmetic is fixed, so results do not depend on the timing.
 """
 
 from __future__ import annotations
@@ -45,13 +55,9 @@ from numba import njit
 from numba.extending import get_cython_function_address
 from threadpoolctl import ThreadpoolController
 
-from sono_mj.exceptions import ConfidenceError
+from sono_mj.exceptions import NotPositiveDefiniteError
 
 __all__ = ["MultifrontalCholesky", "NotPositiveDefiniteError"]
-
-
-class NotPositiveDefiniteError(ConfidenceError):
-    """The matrix handed to :meth:`MultifrontalCholesky.factor` is not positive definite."""
 
 
 _vp = ctypes.c_void_p
@@ -440,7 +446,7 @@ class MultifrontalCholesky:
                 run_len.append(np.diff(np.append(starts, pos.size)))
                 run_dst.append(pos[starts])
             run_ptr[t + 1] = run_ptr[t] + (len(run_b0[-1]) if p >= 0 else 0)
-        # Offsets of the original entries inside their fronts (C layout: column-major F).
+        # Offsets of the original entries inside their panels.
         orig_off = np.empty(indices.size, dtype=np.int64)
         for t in range(nsn):
             st, en = int(sn[t]), int(sn[t + 1])
