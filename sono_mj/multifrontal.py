@@ -46,12 +46,12 @@ from both. Each subtree's arithmetic is fixed, so results do not depend on the t
 
 from __future__ import annotations
 
-import ctypes
 import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from numba import njit
+from llvmlite import binding as llvm_binding
+from numba import njit, types
 from numba.extending import get_cython_function_address
 from threadpoolctl import ThreadpoolController
 
@@ -60,16 +60,22 @@ from sono_mj.exceptions import NotPositiveDefiniteError
 __all__ = ["MultifrontalCholesky", "NotPositiveDefiniteError"]
 
 
-_vp = ctypes.c_void_p
-_dpotrf = ctypes.CFUNCTYPE(None, _vp, _vp, _vp, _vp, _vp)(
-    get_cython_function_address("scipy.linalg.cython_lapack", "dpotrf")
-)
-_dtrsm = ctypes.CFUNCTYPE(None, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp)(
-    get_cython_function_address("scipy.linalg.cython_blas", "dtrsm")
-)
-_dsyrk = ctypes.CFUNCTYPE(None, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp, _vp)(
-    get_cython_function_address("scipy.linalg.cython_blas", "dsyrk")
-)
+def _blas_symbol(module: str, name: str, nargs: int) -> types.ExternalFunction:
+    """SciPy's LAPACK/BLAS routine ``name`` as a function compiled code calls by symbol.
+
+    The routine's address is registered with LLVM under ``sono_mj_<name>``; calling it
+    by that name (rather than through a ctypes pointer baked into the code) lets numba
+    cache the compiled functions on disk. Fortran convention: every argument a pointer,
+    passed here as an address (``array.ctypes.data``).
+    """
+    symbol = f"sono_mj_{name}"
+    llvm_binding.add_symbol(symbol, get_cython_function_address(module, name))
+    return types.ExternalFunction(symbol, types.void(*([types.uintp] * nargs)))
+
+
+_dpotrf = _blas_symbol("scipy.linalg.cython_lapack", "dpotrf", 5)
+_dtrsm = _blas_symbol("scipy.linalg.cython_blas", "dtrsm", 11)
+_dsyrk = _blas_symbol("scipy.linalg.cython_blas", "dsyrk", 10)
 
 # Reassociation and contraction (FMA) let the compiler vectorise sums; no 'nnan'/'ninf',
 # so a NaN pivot is still caught.
@@ -86,7 +92,7 @@ _BLAS_MIN_WORK = 100_000.0
 _PARALLEL_MIN_N = 2000
 
 
-@njit(nogil=True)  # not cached: numba cannot cache code that calls ctypes pointers
+@njit(cache=True, nogil=True)
 def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
     """``dpotrf`` on F11, ``dtrsm`` for L21 (both in the panel), ``dsyrk`` into the block.
 
@@ -97,20 +103,20 @@ def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
     ints[1] = m
     ints[2] = max(r, 1)
     # chars: L, R, T, N
-    _dpotrf(chars[0:].ctypes, ints[0:].ctypes, panel.ctypes, ints[1:].ctypes, ints[3:].ctypes)
+    ch = chars.ctypes.data
+    it = ints.ctypes.data
+    al = alpha.ctypes.data
+    p0 = panel.ctypes.data
+    _dpotrf(ch, it, p0, it + 4, it + 12)
     if ints[3] != 0:
         return ints[3]
     if r > 0:
         alpha[0] = 1.0
         alpha[1] = -1.0
         # L21 := F21 L11^{-T}: side R, uplo L, trans T, diag N; B is r x s at F[s, 0].
-        _dtrsm(chars[1:].ctypes, chars[0:].ctypes, chars[2:].ctypes, chars[3:].ctypes,
-               ints[2:].ctypes, ints[0:].ctypes, alpha[0:].ctypes, panel.ctypes, ints[1:].ctypes,
-               panel[s:].ctypes, ints[1:].ctypes)
+        _dtrsm(ch + 1, ch, ch + 2, ch + 3, it + 8, it, al, p0, it + 4, p0 + 8 * s, it + 4)
         # U := F22 - L21 L21^T (lower): uplo L, trans N, n = r, k = s; U is the block (ld r).
-        _dsyrk(chars[0:].ctypes, chars[3:].ctypes, ints[2:].ctypes, ints[0:].ctypes,
-               alpha[1:].ctypes, panel[s:].ctypes, ints[1:].ctypes, alpha[0:].ctypes,
-               block.ctypes, ints[2:].ctypes)
+        _dsyrk(ch, ch + 3, it + 8, it, al + 8, p0 + 8 * s, it + 4, al, block.ctypes.data, it + 8)
     return 0
 
 
@@ -228,7 +234,7 @@ def _extend_add(t, child, rc, rel, run_ptr, run_b0, run_len, run_dst, panel, blo
                 dst[i] += src[i]
 
 
-@njit(nogil=True)  # not cached: numba cannot cache code that calls ctypes pointers
+@njit(cache=True, nogil=True)
 def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, alloc_ptr, alloc, rel_ptr, rel,
                   run_ptr, run_b0, run_len, run_dst, use_blas, l_ptr, lstore, arena, slot_off):
     """Factor supernodes ``lo .. hi-1`` (a union of whole subtrees).
@@ -284,7 +290,7 @@ def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, allo
     return 0
 
 
-@njit(nogil=True)  # not cached: numba cannot cache code that calls ctypes pointers
+@njit(cache=True, nogil=True)
 def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, run_ptr, run_b0, run_len, run_dst,
                  l_ptr, lstore, block_a, ca, block_b, cb):
     """Assemble the root (no update block) from A and the update blocks of its two
