@@ -26,11 +26,11 @@ geometric one: recursively cut the larger side of the rectangle with a one-pixel
 which separates an 8-connected grid; the lines and the leaf boxes are the supernodes),
 the lower-triangular pattern of the permuted matrix and the symbolic analysis of a
 multifrontal Cholesky factorisation (:mod:`sono_mj.multifrontal`); each image then costs
-a vectorised weight computation, one gather into the fixed pattern, the numeric
+one compiled pass that writes the weights into the fixed pattern, the numeric
 factorisation ``P L_UU P^T = R R^T`` (compiled, the two halves below the top separator
-on the two cores) and two triangular solves. Without numba, SciPy's SuperLU with the
-same ordering and diagonal pivoting gives the same solution to rounding, several times
-slower (see ``docs/confidence.md``).
+on the two cores) and two triangular solves. ``backend="superlu"`` solves the same
+system with SciPy's SuperLU (same ordering, diagonal pivoting): the same solution to
+rounding, several times slower, kept as the reference (see ``docs/confidence.md``).
 
 Degenerate inputs have a defined result: a constant or all-zero image (probe off the
 patient) gives ``x = 0`` everywhere, so vertical edges weigh ``1 + 1e-5`` and
@@ -51,7 +51,8 @@ import scipy.sparse.linalg as spla
 from numba import njit, types
 from numba.extending import intrinsic
 
-from sono_mj.exceptions import ConfidenceError
+from sono_mj.exceptions import ConfidenceError, NotPositiveDefiniteError
+from sono_mj.multifrontal import MultifrontalCholesky
 
 __all__ = ["ConfidenceMapSolver", "confidence_map", "nested_dissection", "roi_slices", "ROI_SHAPE", "ROI_REFERENCE_IMAGE"]
 
@@ -64,8 +65,6 @@ _EPS = float(np.finfo(np.float64).eps)
 _WEIGHT_FLOOR = 1e-5
 _MODES = ("exact",)
 _ND_LEAF = 4  # nested-dissection leaf side (px); measured fastest (docs/confidence.md)
-
-from sono_mj.multifrontal import MultifrontalCholesky, NotPositiveDefiniteError
 
 
 def roi_slices(shape: tuple[int, int]) -> tuple[slice, slice]:
@@ -306,8 +305,7 @@ class _GridSystem:
 
     shape: tuple[int, int]
     n: int  # unknowns, (h-2) * w
-    order: np.ndarray  # order[k] = row-major unknown id eliminated k-th
-    inv: np.ndarray  # inv[u] = elimination position of unknown u
+    inv: np.ndarray  # inv[u] = elimination position of row-major unknown u
     pos: np.ndarray  # CSC position of each value of the _system_values layout
     indptr: np.ndarray  # lower triangle of P A P^T, CSC
     indices: np.ndarray
@@ -342,7 +340,7 @@ class _GridSystem:
         indptr = np.zeros(n + 1, dtype=np.int64)
         np.add.at(indptr, col_s + 1, 1)
         indptr = np.cumsum(indptr)
-        sysm = cls(shape=shape, n=n, order=order, inv=inv.astype(np.int32), pos=pos.astype(np.int32), indptr=indptr,
+        sysm = cls(shape=shape, n=n, inv=inv.astype(np.int32), pos=pos.astype(np.int32), indptr=indptr,
                    indices=row_s, backend=backend)
         if backend == "multifrontal":
             sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes)

@@ -203,6 +203,27 @@ def test_solver_reuse_across_shapes():
     np.testing.assert_allclose(s2(a), ma, atol=1e-12)
 
 
+def test_fast_exponential_matches_numpy():
+    """The vectorisable exp of the edge weights: within 2 ulp of NumPy's on [-700, 0]."""
+    from numba import njit
+
+    from sono_mj.confidence import _exp_nonpositive
+
+    @njit
+    def apply(x):
+        out = np.empty_like(x)
+        for i in range(x.size):
+            out[i] = _exp_nonpositive(x[i])
+        return out
+
+    rng = np.random.default_rng(12)
+    x = np.concatenate([-rng.uniform(0, 1, 5000), -rng.uniform(0, 90, 5000), -rng.uniform(0, 700, 5000),
+                        [0.0, -0.0, -1e-300, -np.log(2) / 2, -np.log(2), -89.999, -700.0]])
+    ref = np.exp(x)
+    np.testing.assert_array_less(np.abs(apply(x) - ref), 2.3 * np.finfo(float).eps * ref + 1e-320)
+    assert apply(np.array([-1000.0]))[0] == pytest.approx(np.exp(-700.0))  # clamped; weights add 1e-5
+
+
 def test_superlu_reference_matches_monai():
     img = bone_like((45, 38), np.random.default_rng(4))
     s = ConfidenceMapSolver()
