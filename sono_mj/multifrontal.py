@@ -314,15 +314,20 @@ def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, r
     return 0
 
 
+@njit(cache=True, inline="always")
+def _front_rows(t, sn_start, fr_ptr, fronts):
+    """Front ``t``'s first column, ``s``, ``m``, ``r`` and its rows ``R_t`` (global indices)."""
+    st = sn_start[t]
+    s = sn_start[t + 1] - st
+    m = fr_ptr[t + 1] - fr_ptr[t]
+    return st, s, m, m - s, fronts[fr_ptr[t] + s: fr_ptr[t + 1]]
+
+
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order)."""
     for t in range(lo, hi):
-        st = sn_start[t]
-        s = sn_start[t + 1] - st
-        m = fr_ptr[t + 1] - fr_ptr[t]
-        r = m - s
-        rows = fronts[fr_ptr[t] + s: fr_ptr[t + 1]]
+        st, s, m, r, rows = _front_rows(t, sn_start, fr_ptr, fronts)
         ys = y[st: st + s]
         acc = tmp[:r]
         acc[:] = 0.0
@@ -345,11 +350,7 @@ def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
 def _backward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """``y <- L^{-T} y`` restricted to the supernodes ``hi-1 .. lo`` (reverse order)."""
     for t in range(hi - 1, lo - 1, -1):
-        st = sn_start[t]
-        s = sn_start[t + 1] - st
-        m = fr_ptr[t + 1] - fr_ptr[t]
-        r = m - s
-        rows = fronts[fr_ptr[t] + s: fr_ptr[t + 1]]
+        st, s, m, r, rows = _front_rows(t, sn_start, fr_ptr, fronts)
         ys = y[st: st + s]
         yr = tmp[:r]
         for i in range(r):
