@@ -56,6 +56,8 @@ from numba.extending import get_cython_function_address
 from threadpoolctl import ThreadpoolController
 
 from sono_mj.exceptions import NotPositiveDefiniteError
+from sono_mj.simd import LANES as _W
+from sono_mj.simd import ld, st, vbcast, vfnma, vhsum, vload, vmul, vstore, vzero
 
 __all__ = ["MultifrontalCholesky", "NotPositiveDefiniteError"]
 
@@ -92,11 +94,155 @@ _BLAS_MIN_WORK = 100_000.0
 _PARALLEL_MIN_N = 2000
 
 
+# --- vector helpers (offsets into one storage array; no slices, see sono_mj.simd) ---------
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _zero(a, o, n):
+    """``a[o : o + n] = 0``."""
+    z = vzero()
+    i = 0
+    while i + _W <= n:
+        vstore(a, o + i, z)
+        i += _W
+    while i < n:
+        st(a, o + i, 0.0)
+        i += 1
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _scale(a, o, c, n):
+    """``a[o : o + n] *= c``."""
+    cv = vbcast(c)
+    i = 0
+    while i + _W <= n:
+        vstore(a, o + i, vmul(cv, vload(a, o + i)))
+        i += _W
+    while i < n:
+        st(a, o + i, c * ld(a, o + i))
+        i += 1
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _axpy(dst, d0, src, s0, c, n):
+    """``dst[d0 : d0 + n] -= c * src[s0 : s0 + n]``."""
+    cv = vbcast(c)
+    i = 0
+    while i + _W <= n:
+        vstore(dst, d0 + i, vfnma(cv, vload(src, s0 + i), vload(dst, d0 + i)))
+        i += _W
+    while i < n:
+        st(dst, d0 + i, ld(dst, d0 + i) - c * ld(src, s0 + i))
+        i += 1
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _dot(a, ao, b, bo, n):
+    """``a[ao : ao + n] . b[bo : bo + n]``."""
+    acc = vzero()
+    i = 0
+    while i + _W <= n:
+        acc = vfnma(vload(a, ao + i), vload(b, bo + i), acc)
+        i += _W
+    t = -vhsum(acc)
+    while i < n:
+        t += ld(a, ao + i) * ld(b, bo + i)
+        i += 1
+    return t
+
+
+# --- dense kernels of one front ------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _rank4_column(dst, d0, p, b0, b1, b2, b3, z1, z2, z3, jc, js, n):
+    """``dst[d0 + i] -= sum_c z_c p[b_c + jc] p[b_c + js + i]`` for ``i < n`` (``z_0 = 1``).
+
+    Trailing column ``jc``, rows ``js ..``, of a rank-4 update by the pivot columns at
+    ``b_c``; a pivot block of fewer than four columns passes ``z_c = 0`` (``b_c = b_0``).
+    """
+    a0 = ld(p, b0 + jc)
+    a1 = z1 * ld(p, b1 + jc)
+    a2 = z2 * ld(p, b2 + jc)
+    a3 = z3 * ld(p, b3 + jc)
+    c0 = vbcast(a0)
+    c1 = vbcast(a1)
+    c2 = vbcast(a2)
+    c3 = vbcast(a3)
+    i = 0
+    while i + _W <= n:
+        x = vload(dst, d0 + i)
+        x = vfnma(c0, vload(p, b0 + js + i), x)
+        x = vfnma(c1, vload(p, b1 + js + i), x)
+        x = vfnma(c2, vload(p, b2 + js + i), x)
+        x = vfnma(c3, vload(p, b3 + js + i), x)
+        vstore(dst, d0 + i, x)
+        i += _W
+    while i < n:
+        q = a0 * ld(p, b0 + js + i) + a1 * ld(p, b1 + js + i) + a2 * ld(p, b2 + js + i) + a3 * ld(p, b3 + js + i)
+        st(dst, d0 + i, ld(dst, d0 + i) - q)
+        i += 1
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _rank4_tile(dst, d0, ldd, p, b0, b1, b2, b3, z1, z2, z3, j, n):
+    """:func:`_rank4_column` for the four trailing columns ``j .. j+3`` in one pass.
+
+    Column ``j + c`` is updated from row ``j`` (at ``dst[d0 + c * ldd]``), so rows
+    ``j .. j+c-1`` of it, above its diagonal, are written too: they are unused storage
+    (the upper triangle of a front is never read). Each pivot vector is loaded once
+    for the four columns.
+    """
+    e0 = d0
+    e1 = d0 + ldd
+    e2 = d0 + 2 * ldd
+    e3 = d0 + 3 * ldd
+    a00 = vbcast(ld(p, b0 + j))
+    a01 = vbcast(z1 * ld(p, b1 + j))
+    a02 = vbcast(z2 * ld(p, b2 + j))
+    a03 = vbcast(z3 * ld(p, b3 + j))
+    a10 = vbcast(ld(p, b0 + j + 1))
+    a11 = vbcast(z1 * ld(p, b1 + j + 1))
+    a12 = vbcast(z2 * ld(p, b2 + j + 1))
+    a13 = vbcast(z3 * ld(p, b3 + j + 1))
+    a20 = vbcast(ld(p, b0 + j + 2))
+    a21 = vbcast(z1 * ld(p, b1 + j + 2))
+    a22 = vbcast(z2 * ld(p, b2 + j + 2))
+    a23 = vbcast(z3 * ld(p, b3 + j + 2))
+    a30 = vbcast(ld(p, b0 + j + 3))
+    a31 = vbcast(z1 * ld(p, b1 + j + 3))
+    a32 = vbcast(z2 * ld(p, b2 + j + 3))
+    a33 = vbcast(z3 * ld(p, b3 + j + 3))
+    i = 0
+    while i + _W <= n:
+        s0 = vload(p, b0 + j + i)
+        s1 = vload(p, b1 + j + i)
+        s2 = vload(p, b2 + j + i)
+        s3 = vload(p, b3 + j + i)
+        x = vload(dst, e0 + i)
+        x = vfnma(a03, s3, vfnma(a02, s2, vfnma(a01, s1, vfnma(a00, s0, x))))
+        vstore(dst, e0 + i, x)
+        x = vload(dst, e1 + i)
+        x = vfnma(a13, s3, vfnma(a12, s2, vfnma(a11, s1, vfnma(a10, s0, x))))
+        vstore(dst, e1 + i, x)
+        x = vload(dst, e2 + i)
+        x = vfnma(a23, s3, vfnma(a22, s2, vfnma(a21, s1, vfnma(a20, s0, x))))
+        vstore(dst, e2 + i, x)
+        x = vload(dst, e3 + i)
+        x = vfnma(a33, s3, vfnma(a32, s2, vfnma(a31, s1, vfnma(a30, s0, x))))
+        vstore(dst, e3 + i, x)
+        i += _W
+    if i < n:
+        for c in range(4):
+            _rank4_column(dst, d0 + c * ldd + i, p, b0, b1, b2, b3, z1, z2, z3, j + c, j + i, n - i)
+
+
 @njit(cache=True, nogil=True)
-def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
+def _partial_factor_blas(lstore, po, arena, bo, m, s, chars, ints, alpha):
     """``dpotrf`` on F11, ``dtrsm`` for L21 (both in the panel), ``dsyrk`` into the block.
 
-    Returns 0, or the 1-based column of ``S`` whose pivot was not positive.
+    The panel starts at ``lstore[po]``, the block at ``arena[bo]``. Returns 0, or the
+    1-based column of ``S`` whose pivot was not positive.
     """
     r = m - s
     ints[0] = s
@@ -106,7 +252,7 @@ def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
     ch = chars.ctypes.data
     it = ints.ctypes.data
     al = alpha.ctypes.data
-    p0 = panel.ctypes.data
+    p0 = lstore.ctypes.data + 8 * po
     _dpotrf(ch, it, p0, it + 4, it + 12)
     if ints[3] != 0:
         return ints[3]
@@ -116,127 +262,103 @@ def _partial_factor_blas(panel, block, m, s, chars, ints, alpha):
         # L21 := F21 L11^{-T}: side R, uplo L, trans T, diag N; B is r x s at F[s, 0].
         _dtrsm(ch + 1, ch, ch + 2, ch + 3, it + 8, it, al, p0, it + 4, p0 + 8 * s, it + 4)
         # U := F22 - L21 L21^T (lower): uplo L, trans N, n = r, k = s; U is the block (ld r).
-        _dsyrk(ch, ch + 3, it + 8, it, al + 8, p0 + 8 * s, it + 4, al, block.ctypes.data, it + 8)
+        _dsyrk(ch, ch + 3, it + 8, it, al + 8, p0 + 8 * s, it + 4, al, arena.ctypes.data + 8 * bo, it + 8)
     return 0
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
-def _partial_factor_loops(panel, block, m, s):
+def _partial_factor_loops(lstore, po, arena, bo, m, s):
     """The same as :func:`_partial_factor_blas` in compiled loops (small fronts).
 
-    Right-looking, four columns at a time: the four are factored among themselves,
-    then every later column ``j`` gets their rank-4 update in one pass over its
-    contiguous storage (a quarter of the loop overhead of one column at a time).
+    Right-looking, four pivot columns at a time: the four are factored among
+    themselves, then the trailing columns get their rank-4 update, four columns per
+    pass (:func:`_rank4_tile`), the panel's columns in the panel and the update
+    block's in the block.
     """
     r = m - s
     k0 = 0
     while k0 < s:
         kb = min(4, s - k0)
         for k in range(k0, k0 + kb):
-            pk = panel[k * m: (k + 1) * m]
-            d = pk[k]
+            pk = po + k * m
+            d = ld(lstore, pk + k)
             if not d > 0.0:
                 return k + 1
             d = np.sqrt(d)
-            pk[k] = d
-            inv = 1.0 / d
-            tail = pk[k + 1: m]
-            for i in range(m - k - 1):
-                tail[i] *= inv
+            st(lstore, pk + k, d)
+            _scale(lstore, pk + k + 1, 1.0 / d, m - k - 1)
             for j in range(k + 1, k0 + kb):
-                lj = pk[j]
-                dst = panel[j * m + j: (j + 1) * m]
-                src = pk[j: m]
-                for i in range(m - j):
-                    dst[i] -= lj * src[i]
+                _axpy(lstore, po + j * m + j, lstore, pk + j, ld(lstore, pk + j), m - j)
         j1 = k0 + kb
-        if kb == 4:
-            p0 = panel[k0 * m: (k0 + 1) * m]
-            p1 = panel[(k0 + 1) * m: (k0 + 2) * m]
-            p2 = panel[(k0 + 2) * m: (k0 + 3) * m]
-            p3 = panel[(k0 + 3) * m: (k0 + 4) * m]
-            for j in range(j1, m):
-                a0 = p0[j]
-                a1 = p1[j]
-                a2 = p2[j]
-                a3 = p3[j]
-                if j < s:
-                    dst = panel[j * m + j: (j + 1) * m]
-                else:
-                    dst = block[(j - s) * r + (j - s): (j - s + 1) * r]
-                s0 = p0[j: m]
-                s1 = p1[j: m]
-                s2 = p2[j: m]
-                s3 = p3[j: m]
-                for i in range(m - j):
-                    dst[i] -= a0 * s0[i] + a1 * s1[i] + a2 * s2[i] + a3 * s3[i]
-        else:
-            for k in range(k0, j1):
-                pk = panel[k * m: (k + 1) * m]
-                for j in range(j1, m):
-                    lj = pk[j]
-                    if j < s:
-                        dst = panel[j * m + j: (j + 1) * m]
-                    else:
-                        dst = block[(j - s) * r + (j - s): (j - s + 1) * r]
-                    src = pk[j: m]
-                    for i in range(m - j):
-                        dst[i] -= lj * src[i]
+        b0 = po + k0 * m
+        b1 = b0 + m if kb > 1 else b0
+        b2 = b0 + 2 * m if kb > 2 else b0
+        b3 = b0 + 3 * m if kb > 3 else b0
+        z1 = 1.0 if kb > 1 else 0.0
+        z2 = 1.0 if kb > 2 else 0.0
+        z3 = 1.0 if kb > 3 else 0.0
+        j = j1
+        while j + 4 <= s:
+            _rank4_tile(lstore, po + j * m + j, m, lstore, b0, b1, b2, b3, z1, z2, z3, j, m - j)
+            j += 4
+        while j < s:
+            _rank4_column(lstore, po + j * m + j, lstore, b0, b1, b2, b3, z1, z2, z3, j, j, m - j)
+            j += 1
+        j = max(j1, s)
+        while j + 4 <= m:
+            _rank4_tile(arena, bo + (j - s) * (r + 1), r, lstore, b0, b1, b2, b3, z1, z2, z3, j, m - j)
+            j += 4
+        while j < m:
+            _rank4_column(arena, bo + (j - s) * (r + 1), lstore, b0, b1, b2, b3, z1, z2, z3, j, j, m - j)
+            j += 1
         k0 += kb
     return 0
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
-def _assemble(data, indptr, orig_off, st, s, m, panel, block):
-    """Zero the lower triangles of a front's panel and block, add A's columns ``st : st+s``."""
+def _assemble(data, indptr, orig_off, st_, s, m, lstore, po, arena, bo):
+    """Zero the lower triangles of a front's panel (at ``lstore[po]``) and block (at
+    ``arena[bo]``), add A's columns ``st_ : st_ + s``."""
     r = m - s
     for j in range(s):
-        panel[j * m + j: (j + 1) * m] = 0.0
+        _zero(lstore, po + j * m + j, m - j)
     for a in range(r):
-        block[a * r + a: (a + 1) * r] = 0.0
-    for e in range(indptr[st], indptr[st + s]):
-        panel[orig_off[e]] += data[e]
+        _zero(arena, bo + a * r + a, r - a)
+    for e in range(indptr[st_], indptr[st_ + s]):
+        o = po + orig_off[e]
+        st(lstore, o, ld(lstore, o) + ld(data, e))
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
-def _extend_add(t, child, rc, rel, run_ptr, run_b0, run_len, run_dst, panel, block, mp, sp_):
-    """Add the update block ``child`` (rc x rc) of front ``t`` into its parent's front.
+def _extend_add(child, co, rc, rel, ro, lstore, ppo, parena, pbo, mp, sp_):
+    """Add an update block (``rc x rc`` at ``child[co]``, lower triangle) into the parent front.
 
-    ``rel[a]`` is the parent position of update index ``a``; update indices fall in runs
-    (``run_b0``, ``run_len``) of consecutive parent positions starting at ``run_dst``, so
-    each column is added as a few contiguous slices. Parent column ``j`` lives in the
-    panel (``j < sp_``) or in the block (row ``j - sp_``).
+    ``rel[ro + a]`` is the parent position of update index ``a``. Parent column ``j``
+    lives in the panel (``j < sp_``, at ``lstore[ppo]``) or in the block (row ``j - sp_``,
+    at ``parena[pbo]``); in both, parent row ``i`` of column ``j`` is at ``base_j + i``, so
+    entry ``(b, a)`` goes to ``base_rel[a] + rel[b]``. Entry by entry: the update indices
+    do fall in runs of consecutive parent positions, but adding the runs as vector
+    pieces measured 2-3x slower than this loop (1.7-2.9 cycles per entry).
     """
     rp = mp - sp_
-    q0, q1 = run_ptr[t], run_ptr[t + 1]
     for a in range(rc):
-        j = rel[a]
+        j = rel[ro + a]
+        u = co + a * rc
         if j < sp_:
-            col = panel[j * mp: (j + 1) * mp]
-            shift = 0
+            base = ppo + j * mp
+            for b in range(a, rc):
+                o = base + rel[ro + b]
+                st(lstore, o, ld(lstore, o) + ld(child, u + b))
         else:
-            col = block[(j - sp_) * rp: (j - sp_ + 1) * rp]
-            shift = sp_
-        urow = child[a * rc: (a + 1) * rc]
-        for q in range(q0, q1):
-            b0 = run_b0[q]
-            b1 = b0 + run_len[q]
-            if b1 <= a:
-                continue
-            d0 = run_dst[q] - shift
-            if b0 < a:
-                d0 += a - b0
-                b0 = a
-            n = b1 - b0
-            dst = col[d0: d0 + n]
-            src = urow[b0: b1]
-            for i in range(n):
-                dst[i] += src[i]
+            base = pbo + (j - sp_) * rp - sp_
+            for b in range(a, rc):
+                o = base + rel[ro + b]
+                st(parena, o, ld(parena, o) + ld(child, u + b))
 
 
 @njit(cache=True, nogil=True)
 def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, alloc_ptr, alloc, rel_ptr, rel,
-                  run_ptr, run_b0, run_len, run_dst, use_blas, l_ptr, lstore, arena, slot_off):
+                  use_blas, l_ptr, lstore, arena, slot_off):
     """Factor supernodes ``lo .. hi-1`` (a union of whole subtrees).
 
     Front ``t`` is its panel (columns ``S_t`` of ``L``, in ``lstore``) and its update
@@ -261,111 +383,142 @@ def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, allo
             ra = ma - sa
             slot_off[sp] = top
             sp += 1
-            _assemble(data, indptr, orig_off, sn_start[a], sa, ma, lstore[l_ptr[a]: l_ptr[a + 1]],
-                      arena[top: top + ra * ra])
+            _assemble(data, indptr, orig_off, sn_start[a], sa, ma, lstore, l_ptr[a], arena, top)
             top += ra * ra
-        st = sn_start[k]
-        s = sn_start[k + 1] - st
+        st_ = sn_start[k]
+        s = sn_start[k + 1] - st_
         m = fr_ptr[k + 1] - fr_ptr[k]
         r = m - s
-        off = slot_off[sp - 1]
-        panel = lstore[l_ptr[k]: l_ptr[k + 1]]
-        block = arena[off: off + r * r]
+        bo = slot_off[sp - 1]
         if use_blas[k]:
-            fail = _partial_factor_blas(panel, block, m, s, chars, ints, alpha)
+            fail = _partial_factor_blas(lstore, l_ptr[k], arena, bo, m, s, chars, ints, alpha)
         else:
-            fail = _partial_factor_loops(panel, block, m, s)
+            fail = _partial_factor_loops(lstore, l_ptr[k], arena, bo, m, s)
         if fail != 0:
-            return st + fail
+            return st_ + fail
         p = parent[k]
         if p >= lo and p < hi:
             sp_ = sn_start[p + 1] - sn_start[p]
             mp = fr_ptr[p + 1] - fr_ptr[p]
-            rp = mp - sp_
-            poff = slot_off[sp - 2]
-            _extend_add(k, block, r, rel[rel_ptr[k]: rel_ptr[k + 1]], run_ptr, run_b0, run_len, run_dst,
-                        lstore[l_ptr[p]: l_ptr[p + 1]], arena[poff: poff + rp * rp], mp, sp_)
+            _extend_add(arena, bo, r, rel, rel_ptr[k], lstore, l_ptr[p], arena, slot_off[sp - 2], mp, sp_)
             sp -= 1
-            top = off
+            top = bo
     return 0
 
 
 @njit(cache=True, nogil=True)
-def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, run_ptr, run_b0, run_len, run_dst,
-                 l_ptr, lstore, block_a, ca, block_b, cb):
+def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l_ptr, lstore, block_a, ca, block_b, cb):
     """Assemble the root (no update block) from A and the update blocks of its two
     subtrees' roots ``ca``/``cb`` (each at the start of its own arena), then factor it."""
     chars = np.array([ord("L"), ord("R"), ord("T"), ord("N")], dtype=np.uint8)
     ints = np.zeros(4, dtype=np.int32)
     alpha = np.zeros(2)
-    st = sn_start[root]
-    s = sn_start[root + 1] - st
+    st_ = sn_start[root]
+    s = sn_start[root + 1] - st_
     m = fr_ptr[root + 1] - fr_ptr[root]
-    panel = lstore[l_ptr[root]: l_ptr[root + 1]]
-    empty = np.zeros(0)
-    _assemble(data, indptr, orig_off, st, s, m, panel, empty)
+    po = l_ptr[root]
+    empty = np.zeros(1)
+    _assemble(data, indptr, orig_off, st_, s, m, lstore, po, empty, 0)
     for ch, buf in ((ca, block_a), (cb, block_b)):
         rc = fr_ptr[ch + 1] - fr_ptr[ch] - (sn_start[ch + 1] - sn_start[ch])
-        _extend_add(ch, buf, rc, rel[rel_ptr[ch]: rel_ptr[ch + 1]], run_ptr, run_b0, run_len, run_dst,
-                    panel, empty, m, s)
-    fail = _partial_factor_blas(panel, empty, m, s, chars, ints, alpha)
+        _extend_add(buf, 0, rc, rel, rel_ptr[ch], lstore, po, empty, 0, m, s)
+    fail = _partial_factor_blas(lstore, po, empty, 0, m, s, chars, ints, alpha)
     if fail != 0:
-        return st + fail
+        return st_ + fail
     return 0
-
-
-@njit(cache=True, inline="always")
-def _front_rows(t, sn_start, fr_ptr, fronts):
-    """Front ``t``'s first column, ``s``, ``m``, ``r`` and its rows ``R_t`` (global indices)."""
-    st = sn_start[t]
-    s = sn_start[t + 1] - st
-    m = fr_ptr[t + 1] - fr_ptr[t]
-    return st, s, m, m - s, fronts[fr_ptr[t] + s: fr_ptr[t + 1]]
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
-    """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order)."""
+    """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order).
+
+    Per supernode: ``y_S <- L11^{-1} y_S`` column by column, then ``t = L21 y_S`` (four
+    columns per pass over ``t``) and ``y[R] -= t``.
+    """
     for t in range(lo, hi):
-        st, s, m, r, rows = _front_rows(t, sn_start, fr_ptr, fronts)
-        ys = y[st: st + s]
-        acc = tmp[:r]
-        acc[:] = 0.0
+        st_ = sn_start[t]
+        s = sn_start[t + 1] - st_
+        m = fr_ptr[t + 1] - fr_ptr[t]
+        r = m - s
+        po = l_ptr[t]
         for j in range(s):
-            pj = lstore[l_ptr[t] + j * m: l_ptr[t] + (j + 1) * m]
-            xj = ys[j] / pj[j]
-            ys[j] = xj
-            low = pj[j + 1: s]
-            yl = ys[j + 1: s]
-            for i in range(s - j - 1):
-                yl[i] -= low[i] * xj
-            off = pj[s: m]
-            for i in range(r):
-                acc[i] += off[i] * xj
+            pj = po + j * m
+            xj = ld(y, st_ + j) / ld(lstore, pj + j)
+            st(y, st_ + j, xj)
+            _axpy(y, st_ + j + 1, lstore, pj + j + 1, xj, s - j - 1)
+        _zero(tmp, 0, r)
+        j = 0
+        while j + 4 <= s:
+            p0 = po + j * m + s
+            x0 = vbcast(ld(y, st_ + j))
+            x1 = vbcast(ld(y, st_ + j + 1))
+            x2 = vbcast(ld(y, st_ + j + 2))
+            x3 = vbcast(ld(y, st_ + j + 3))
+            i = 0
+            while i + _W <= r:
+                v = vload(tmp, i)
+                v = vfnma(x0, vload(lstore, p0 + i), v)
+                v = vfnma(x1, vload(lstore, p0 + m + i), v)
+                v = vfnma(x2, vload(lstore, p0 + 2 * m + i), v)
+                v = vfnma(x3, vload(lstore, p0 + 3 * m + i), v)
+                vstore(tmp, i, v)
+                i += _W
+            for jj in range(j, j + 4):
+                _axpy(tmp, i, lstore, po + jj * m + s + i, ld(y, st_ + jj), r - i)
+            j += 4
+        while j < s:
+            _axpy(tmp, 0, lstore, po + j * m + s, ld(y, st_ + j), r)
+            j += 1
+        f0 = fr_ptr[t] + s
         for i in range(r):
-            y[rows[i]] -= acc[i]
+            q = fronts[f0 + i]
+            st(y, q, ld(y, q) + ld(tmp, i))
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _backward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
-    """``y <- L^{-T} y`` restricted to the supernodes ``hi-1 .. lo`` (reverse order)."""
+    """``y <- L^{-T} y`` restricted to the supernodes ``hi-1 .. lo`` (reverse order).
+
+    Per supernode: gather ``y[R]``, ``y_S -= L21^T y[R]`` (dot products, four columns per
+    pass over ``y[R]``), then ``y_S <- L11^{-T} y_S`` from the last column back.
+    """
     for t in range(hi - 1, lo - 1, -1):
-        st, s, m, r, rows = _front_rows(t, sn_start, fr_ptr, fronts)
-        ys = y[st: st + s]
-        yr = tmp[:r]
+        st_ = sn_start[t]
+        s = sn_start[t + 1] - st_
+        m = fr_ptr[t + 1] - fr_ptr[t]
+        r = m - s
+        po = l_ptr[t]
+        f0 = fr_ptr[t] + s
         for i in range(r):
-            yr[i] = y[rows[i]]
+            st(tmp, i, ld(y, fronts[f0 + i]))
+        j = 0
+        while j + 4 <= s:
+            p0 = po + j * m + s
+            a0 = vzero()
+            a1 = vzero()
+            a2 = vzero()
+            a3 = vzero()
+            i = 0
+            while i + _W <= r:
+                v = vload(tmp, i)
+                a0 = vfnma(v, vload(lstore, p0 + i), a0)
+                a1 = vfnma(v, vload(lstore, p0 + m + i), a1)
+                a2 = vfnma(v, vload(lstore, p0 + 2 * m + i), a2)
+                a3 = vfnma(v, vload(lstore, p0 + 3 * m + i), a3)
+                i += _W
+            # a_c holds minus the partial dot products
+            st(y, st_ + j, ld(y, st_ + j) + vhsum(a0) - _dot(lstore, p0 + i, tmp, i, r - i))
+            st(y, st_ + j + 1, ld(y, st_ + j + 1) + vhsum(a1) - _dot(lstore, p0 + m + i, tmp, i, r - i))
+            st(y, st_ + j + 2, ld(y, st_ + j + 2) + vhsum(a2) - _dot(lstore, p0 + 2 * m + i, tmp, i, r - i))
+            st(y, st_ + j + 3, ld(y, st_ + j + 3) + vhsum(a3) - _dot(lstore, p0 + 3 * m + i, tmp, i, r - i))
+            j += 4
+        while j < s:
+            st(y, st_ + j, ld(y, st_ + j) - _dot(lstore, po + j * m + s, tmp, 0, r))
+            j += 1
         for j in range(s - 1, -1, -1):
-            pj = lstore[l_ptr[t] + j * m: l_ptr[t] + (j + 1) * m]
-            acc = ys[j]
-            low = pj[j + 1: s]
-            yl = ys[j + 1: s]
-            for i in range(s - j - 1):
-                acc -= low[i] * yl[i]
-            off = pj[s: m]
-            for i in range(r):
-                acc -= off[i] * yr[i]
-            ys[j] = acc / pj[j]
+            pj = po + j * m
+            xj = (ld(y, st_ + j) - _dot(lstore, pj + j + 1, y, st_ + j + 1, s - j - 1)) / ld(lstore, pj + j)
+            st(y, st_ + j, xj)
 
 
 class MultifrontalCholesky:
@@ -433,14 +586,10 @@ class MultifrontalCholesky:
         sizes = np.diff(sn)
         m_all = np.diff(fr_ptr)
         r_all = m_all - sizes
-        # Extend-add maps: parent positions of each update index, and their runs.
+        # Extend-add maps: the parent position of each update index.
         rel_ptr = np.zeros(nsn + 1, dtype=np.int64)
         rel_ptr[1:] = np.cumsum(r_all)
         rel = np.zeros(int(rel_ptr[-1]), dtype=np.int64)
-        run_ptr = np.zeros(nsn + 1, dtype=np.int64)
-        run_b0: list[np.ndarray] = []
-        run_len: list[np.ndarray] = []
-        run_dst: list[np.ndarray] = []
         for t in range(nsn):
             p = parent[t]
             if p >= 0:
@@ -448,11 +597,6 @@ class MultifrontalCholesky:
                 if not np.array_equal(fronts[p][pos], structs[t]):  # pragma: no cover - invariant
                     raise AssertionError("front of a child not contained in its parent's front")
                 rel[rel_ptr[t]: rel_ptr[t + 1]] = pos
-                starts = np.flatnonzero(np.diff(pos, prepend=-2) != 1)
-                run_b0.append(starts)
-                run_len.append(np.diff(np.append(starts, pos.size)))
-                run_dst.append(pos[starts])
-            run_ptr[t + 1] = run_ptr[t] + (len(run_b0[-1]) if p >= 0 else 0)
         # Offsets of the original entries inside their panels.
         orig_off = np.empty(indices.size, dtype=np.int64)
         for t in range(nsn):
@@ -518,11 +662,6 @@ class MultifrontalCholesky:
         self._alloc = alloc_order.astype(np.int64)
         self._rel_ptr = rel_ptr
         self._rel = rel.astype(np.int32)
-        self._run_ptr = run_ptr
-        cat = lambda parts: np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)  # noqa: E731
-        self._run_b0 = cat(run_b0)
-        self._run_len = cat(run_len)
-        self._run_dst = cat(run_dst)
         self._use_blas = work >= blas_min_work
         self._l_ptr = np.zeros(nsn + 1, dtype=np.int64)
         self._l_ptr[1:] = np.cumsum(sizes * m_all)
@@ -549,9 +688,8 @@ class MultifrontalCholesky:
     def _factor_range(self, data: np.ndarray, i: int) -> int:
         lo, hi = self._ranges[i]
         return _factor_range(lo, hi, data, self._indptr, self._orig_off, self._sn, self._fr_ptr, self._parent,
-                             self._alloc_ptr, self._alloc, self._rel_ptr, self._rel, self._run_ptr, self._run_b0,
-                             self._run_len, self._run_dst, self._use_blas, self._l_ptr, self._lstore,
-                             self._arenas[i], self._slots[i])
+                             self._alloc_ptr, self._alloc, self._rel_ptr, self._rel, self._use_blas, self._l_ptr,
+                             self._lstore, self._arenas[i], self._slots[i])
 
     def factor(self, data: np.ndarray) -> None:
         """Numeric factorisation of the matrix with CSC values ``data`` (lower triangle).
@@ -586,8 +724,7 @@ class MultifrontalCholesky:
             if not fail:
                 ca, cb, root = self._split
                 fail = _factor_root(root, data, self._indptr, self._orig_off, self._sn, self._fr_ptr, self._rel_ptr,
-                                    self._rel, self._run_ptr, self._run_b0, self._run_len, self._run_dst,
-                                    self._l_ptr, self._lstore, self._arenas[0], ca, self._arenas[1], cb)
+                                    self._rel, self._l_ptr, self._lstore, self._arenas[0], ca, self._arenas[1], cb)
         return fail
 
     def _sweep(self, kernel, y: np.ndarray, i: int) -> None:

@@ -1,0 +1,174 @@
+"""Explicit short vectors and unchecked element access for numba kernels.
+
+The multifrontal kernels (:mod:`sono_mj.multifrontal`) spend their time in loops of 5 to
+100 elements over columns that all live in one storage array. Written with NumPy
+slices, each slice is a new array object (a reference-count increment and decrement,
+i.e. two function calls, per slice), each ``a[i]`` handles negative indices, and LLVM
+guards every vectorised loop with run-time aliasing checks and a scalar remainder loop
+that, at these lengths, does most of the work. The functions here compile to single
+instructions instead:
+
+* :data:`vec` is a numba type lowered to LLVM's ``<4 x double>`` (one AVX register);
+  :func:`vload`/:func:`vstore` move four consecutive ``float64`` at an element offset of
+  a 1-D array, :func:`vbcast` splats a scalar, :func:`vfnma` is ``c - a * b`` (LLVM's
+  ``fmuladd``: one FMA instruction where the CPU has it), :func:`vadd`, :func:`vmul`,
+  :func:`vhsum` (the sum of the four lanes).
+* :func:`ld`/:func:`st` read and write one element at an offset.
+
+None of them checks bounds: callers keep every offset inside the array. Tails of fewer
+than four elements are done with :func:`ld`/:func:`st`: masked vector stores are
+correct but, on the Intel cores measured, a later load that overlaps a masked store
+waits for it to retire (a leaf front took 2.7 us with masked tails, 1.3 us with scalar
+ones). Four lanes rather than eight: the columns are short, so the tails would grow.
+"""
+
+from __future__ import annotations
+
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic, models, register_model
+
+__all__ = ["LANES", "vec", "vload", "vstore", "vbcast", "vzero", "vfnma", "vadd", "vmul", "vhsum", "ld", "st"]
+
+#: Lanes of :data:`vec`.
+LANES = 4
+_VT = ir.VectorType(ir.DoubleType(), LANES)
+_I32 = ir.IntType(32)
+
+
+class _VecType(types.Type):
+    def __init__(self) -> None:
+        super().__init__(name=f"float64x{LANES}")
+
+
+#: The numba type of a vector of :data:`LANES` float64.
+vec = _VecType()
+
+
+@register_model(_VecType)
+class _VecModel(models.PrimitiveModel):
+    def __init__(self, dmm, fe_type):
+        super().__init__(dmm, fe_type, _VT)
+
+
+def _element_ptr(context, builder, arrty, arr, idx):
+    data = context.make_array(arrty)(context, builder, arr).data
+    return builder.gep(data, [idx], inbounds=True)
+
+
+def _fmuladd(builder, a, b, c):
+    fnty = ir.FunctionType(_VT, [_VT, _VT, _VT])
+    fn = cgutils.get_or_insert_function(builder.module, fnty, f"llvm.fmuladd.v{LANES}f64")
+    return builder.call(fn, [a, b, c])
+
+
+@intrinsic
+def vload(typingctx, arr, idx):
+    """``arr[idx : idx + LANES]`` as a vector (no alignment needed)."""
+
+    def codegen(context, builder, sig, args):
+        ptr = builder.bitcast(_element_ptr(context, builder, sig.args[0], args[0], args[1]), _VT.as_pointer())
+        return builder.load(ptr, align=8)
+
+    return vec(arr, idx), codegen
+
+
+@intrinsic
+def vstore(typingctx, arr, idx, v):
+    """``arr[idx : idx + LANES] = v``."""
+
+    def codegen(context, builder, sig, args):
+        ptr = builder.bitcast(_element_ptr(context, builder, sig.args[0], args[0], args[1]), _VT.as_pointer())
+        builder.store(args[2], ptr, align=8)
+        return context.get_dummy_value()
+
+    return types.none(arr, idx, v), codegen
+
+
+@intrinsic
+def vbcast(typingctx, x):
+    """The vector with every lane ``x``."""
+
+    def codegen(context, builder, sig, args):
+        x = context.cast(builder, args[0], sig.args[0], types.float64)
+        v = builder.insert_element(ir.Constant(_VT, ir.Undefined), x, ir.Constant(_I32, 0))
+        return builder.shuffle_vector(v, ir.Constant(_VT, ir.Undefined), ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
+
+    return vec(x), codegen
+
+
+@intrinsic
+def vzero(typingctx):
+    """The zero vector."""
+
+    def codegen(context, builder, sig, args):
+        return ir.Constant(_VT, [0.0] * LANES)
+
+    return vec(), codegen
+
+
+@intrinsic
+def vfnma(typingctx, a, b, c):
+    """``c - a * b`` lane by lane (fused where the CPU has FMA)."""
+
+    def codegen(context, builder, sig, args):
+        return _fmuladd(builder, builder.fneg(args[0]), args[1], args[2])
+
+    return vec(a, b, c), codegen
+
+
+@intrinsic
+def vadd(typingctx, a, b):
+    """``a + b`` lane by lane."""
+
+    def codegen(context, builder, sig, args):
+        return builder.fadd(args[0], args[1])
+
+    return vec(a, b), codegen
+
+
+@intrinsic
+def vmul(typingctx, a, b):
+    """``a * b`` lane by lane."""
+
+    def codegen(context, builder, sig, args):
+        return builder.fmul(args[0], args[1])
+
+    return vec(a, b), codegen
+
+
+@intrinsic
+def vhsum(typingctx, v):
+    """The sum of the lanes, ``(v0 + v2) + (v1 + v3)``."""
+
+    def codegen(context, builder, sig, args):
+        lanes = [builder.extract_element(args[0], ir.Constant(_I32, k)) for k in range(LANES)]
+        while len(lanes) > 1:
+            half = len(lanes) // 2
+            lanes = [builder.fadd(lanes[k], lanes[k + half]) for k in range(half)]
+        return lanes[0]
+
+    return types.float64(v), codegen
+
+
+@intrinsic
+def ld(typingctx, arr, idx):
+    """``arr[idx]`` for ``0 <= idx < arr.size`` (no negative-index or bounds handling)."""
+
+    def codegen(context, builder, sig, args):
+        return builder.load(_element_ptr(context, builder, sig.args[0], args[0], args[1]))
+
+    return arr.dtype(arr, idx), codegen
+
+
+@intrinsic
+def st(typingctx, arr, idx, x):
+    """``arr[idx] = x`` for ``0 <= idx < arr.size``."""
+
+    def codegen(context, builder, sig, args):
+        x = context.cast(builder, args[2], sig.args[2], sig.args[0].dtype)
+        builder.store(x, _element_ptr(context, builder, sig.args[0], args[0], args[1]))
+        return context.get_dummy_value()
+
+    return types.none(arr, idx, x), codegen
