@@ -320,10 +320,8 @@ def _assemble(data, indptr, orig_off, st_, s, m, lstore, po, arena, bo):
     """Zero the lower triangles of a front's panel (at ``lstore[po]``) and block (at
     ``arena[bo]``), add A's columns ``st_ : st_ + s``."""
     r = m - s
-    for j in range(s):
-        _zero(lstore, po + j * m + j, m - j)
-    for a in range(r):
-        _zero(arena, bo + a * r + a, r - a)
+    _zero(lstore, po, s * m)
+    _zero(arena, bo, r * r)
     for e in range(indptr[st_], indptr[st_ + s]):
         o = po + orig_off[e]
         st(lstore, o, ld(lstore, o) + ld(data, e))
