@@ -362,10 +362,9 @@ class _GridSystem:
         """Solve ``P A P^T y = b`` for the lower CSC values ``data``; ``b`` and ``y`` in elimination order."""
         if self.backend == "multifrontal":
             try:
-                self._chol.factor(data)
+                return self._chol.factor_solve(data, b)
             except NotPositiveDefiniteError as exc:  # pragma: no cover - SPD by construction
                 raise ConfidenceError(f"confidence system of shape {self.shape}: {exc}") from exc
-            return self._chol.solve(b)
         a = self._csc_full
         a.data = data[self._full_map]
         lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})

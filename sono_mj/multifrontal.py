@@ -88,8 +88,10 @@ _FAST = {"reassoc", "contract", "arcp", "nsz"}
 _BLAS_THREADS = ThreadpoolController()
 
 # Fronts whose partial factorisation costs fewer multiply-adds than this use the compiled
-# loops, larger ones LAPACK/BLAS (measured crossover, docs/confidence.md).
-_BLAS_MIN_WORK = 100_000.0
+# loops, larger ones LAPACK/BLAS: the loops beat OpenBLAS's single-threaded dpotrf/dtrsm/
+# dsyrk on every front of the 150 x 150 grid (at 150 x 150 only the top front, always
+# LAPACK, is left; at 300 x 300 the crossover lies between 1e6 and 3e6; docs/confidence.md).
+_BLAS_MIN_WORK = 3e6
 # Below this many unknowns the two-thread split costs more than it saves.
 _PARALLEL_MIN_N = 2000
 
@@ -354,10 +356,12 @@ def _extend_add(child, co, rc, rel, ro, lstore, ppo, parena, pbo, mp, sp_):
                 st(parena, o, ld(parena, o) + ld(child, u + b))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=_FAST)
 def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, alloc_ptr, alloc, rel_ptr, rel,
-                  use_blas, l_ptr, lstore, arena, slot_off):
-    """Factor supernodes ``lo .. hi-1`` (a union of whole subtrees).
+                  use_blas, l_ptr, lstore, arena, slot_off, fused, y, fronts, tmp):
+    """Factor supernodes ``lo .. hi-1`` (a union of whole subtrees); with ``fused``, also
+    ``y <- L^{-1} y`` on them, each front's step right after its factorisation, while its
+    panel is in cache (:func:`_forward_front`).
 
     Front ``t`` is its panel (columns ``S_t`` of ``L``, in ``lstore``) and its update
     block (in ``arena``). Both are allocated and assembled when the first supernode of
@@ -394,6 +398,8 @@ def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, allo
             fail = _partial_factor_loops(lstore, l_ptr[k], arena, bo, m, s)
         if fail != 0:
             return st_ + fail
+        if fused:
+            _forward_front(y, k, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp)
         p = parent[k]
         if p >= lo and p < hi:
             sp_ = sn_start[p + 1] - sn_start[p]
@@ -404,10 +410,12 @@ def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, allo
     return 0
 
 
-@njit(cache=True, nogil=True)
-def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l_ptr, lstore, block_a, ca, block_b, cb):
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l_ptr, lstore, block_a, ca, block_b, cb,
+                 fused, y, fronts, tmp):
     """Assemble the root (no update block) from A and the update blocks of its two
-    subtrees' roots ``ca``/``cb`` (each at the start of its own arena), then factor it."""
+    subtrees' roots ``ca``/``cb`` (each at the start of its own arena), then factor it
+    (and, with ``fused``, do its forward substitution step)."""
     chars = np.array([ord("L"), ord("R"), ord("T"), ord("N")], dtype=np.uint8)
     ints = np.zeros(4, dtype=np.int32)
     alpha = np.zeros(2)
@@ -423,54 +431,59 @@ def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l
     fail = _partial_factor_blas(lstore, po, empty, 0, m, s, chars, ints, alpha)
     if fail != 0:
         return st_ + fail
+    if fused:
+        _forward_front(y, root, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp)
     return 0
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
+    """The forward substitution step of supernode ``t``: ``y_S <- L11^{-1} y_S`` column by
+    column, then ``u = L21 y_S`` (four columns per pass over ``u``) and ``y[R] -= u``."""
+    st_ = sn_start[t]
+    s = sn_start[t + 1] - st_
+    m = fr_ptr[t + 1] - fr_ptr[t]
+    r = m - s
+    po = l_ptr[t]
+    for j in range(s):
+        pj = po + j * m
+        xj = ld(y, st_ + j) / ld(lstore, pj + j)
+        st(y, st_ + j, xj)
+        _axpy(y, st_ + j + 1, lstore, pj + j + 1, xj, s - j - 1)
+    _zero(tmp, 0, r)
+    j = 0
+    while j + 4 <= s:
+        p0 = po + j * m + s
+        x0 = vbcast(ld(y, st_ + j))
+        x1 = vbcast(ld(y, st_ + j + 1))
+        x2 = vbcast(ld(y, st_ + j + 2))
+        x3 = vbcast(ld(y, st_ + j + 3))
+        i = 0
+        while i + _W <= r:
+            v = vload(tmp, i)
+            v = vfnma(x0, vload(lstore, p0 + i), v)
+            v = vfnma(x1, vload(lstore, p0 + m + i), v)
+            v = vfnma(x2, vload(lstore, p0 + 2 * m + i), v)
+            v = vfnma(x3, vload(lstore, p0 + 3 * m + i), v)
+            vstore(tmp, i, v)
+            i += _W
+        for jj in range(j, j + 4):
+            _axpy(tmp, i, lstore, po + jj * m + s + i, ld(y, st_ + jj), r - i)
+        j += 4
+    while j < s:
+        _axpy(tmp, 0, lstore, po + j * m + s, ld(y, st_ + j), r)
+        j += 1
+    f0 = fr_ptr[t] + s
+    for i in range(r):
+        q = fronts[f0 + i]
+        st(y, q, ld(y, q) + ld(tmp, i))
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
-    """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order).
-
-    Per supernode: ``y_S <- L11^{-1} y_S`` column by column, then ``t = L21 y_S`` (four
-    columns per pass over ``t``) and ``y[R] -= t``.
-    """
+    """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order)."""
     for t in range(lo, hi):
-        st_ = sn_start[t]
-        s = sn_start[t + 1] - st_
-        m = fr_ptr[t + 1] - fr_ptr[t]
-        r = m - s
-        po = l_ptr[t]
-        for j in range(s):
-            pj = po + j * m
-            xj = ld(y, st_ + j) / ld(lstore, pj + j)
-            st(y, st_ + j, xj)
-            _axpy(y, st_ + j + 1, lstore, pj + j + 1, xj, s - j - 1)
-        _zero(tmp, 0, r)
-        j = 0
-        while j + 4 <= s:
-            p0 = po + j * m + s
-            x0 = vbcast(ld(y, st_ + j))
-            x1 = vbcast(ld(y, st_ + j + 1))
-            x2 = vbcast(ld(y, st_ + j + 2))
-            x3 = vbcast(ld(y, st_ + j + 3))
-            i = 0
-            while i + _W <= r:
-                v = vload(tmp, i)
-                v = vfnma(x0, vload(lstore, p0 + i), v)
-                v = vfnma(x1, vload(lstore, p0 + m + i), v)
-                v = vfnma(x2, vload(lstore, p0 + 2 * m + i), v)
-                v = vfnma(x3, vload(lstore, p0 + 3 * m + i), v)
-                vstore(tmp, i, v)
-                i += _W
-            for jj in range(j, j + 4):
-                _axpy(tmp, i, lstore, po + jj * m + s + i, ld(y, st_ + jj), r - i)
-            j += 4
-        while j < s:
-            _axpy(tmp, 0, lstore, po + j * m + s, ld(y, st_ + j), r)
-            j += 1
-        f0 = fr_ptr[t] + s
-        for i in range(r):
-            q = fronts[f0 + i]
-            st(y, q, ld(y, q) + ld(tmp, i))
+        _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp)
 
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
@@ -683,11 +696,28 @@ class MultifrontalCholesky:
             self._pool_pid = os.getpid()
         return self._pool.submit(fn, *args)
 
-    def _factor_range(self, data: np.ndarray, i: int) -> int:
+    def _factor_range(self, data: np.ndarray, i: int, y: np.ndarray | None = None) -> int:
         lo, hi = self._ranges[i]
+        fused = y is not None
         return _factor_range(lo, hi, data, self._indptr, self._orig_off, self._sn, self._fr_ptr, self._parent,
                              self._alloc_ptr, self._alloc, self._rel_ptr, self._rel, self._use_blas, self._l_ptr,
-                             self._lstore, self._arenas[i], self._slots[i])
+                             self._lstore, self._arenas[i], self._slots[i], fused, y if fused else self._tmps[i],
+                             self._fronts, self._tmps[i])
+
+    def _check_values(self, data: np.ndarray) -> np.ndarray:
+        data = np.ascontiguousarray(data, dtype=np.float64)
+        if data.shape != (self.nnz,):
+            raise ValueError(f"MultifrontalCholesky.factor: expected {self.nnz} values, got shape {data.shape}")
+        if not np.isfinite(data).all():
+            bad = int(np.flatnonzero(~np.isfinite(data))[0])
+            raise ValueError(f"MultifrontalCholesky.factor: value {bad} is {data[bad]} (values must be finite)")
+        return data
+
+    def _check_rhs(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=np.float64)
+        if b.shape != (self.n,):
+            raise ValueError(f"MultifrontalCholesky.solve: expected shape ({self.n},), got {b.shape}")
+        return b
 
     def factor(self, data: np.ndarray) -> None:
         """Numeric factorisation of the matrix with CSC values ``data`` (lower triangle).
@@ -699,31 +729,52 @@ class MultifrontalCholesky:
         Raises:
             NotPositiveDefiniteError: a non-positive pivot (names the column).
         """
-        data = np.ascontiguousarray(data, dtype=np.float64)
-        if data.shape != (self.nnz,):
-            raise ValueError(f"MultifrontalCholesky.factor: expected {self.nnz} values, got shape {data.shape}")
-        if not np.isfinite(data).all():
-            bad = int(np.flatnonzero(~np.isfinite(data))[0])
-            raise ValueError(f"MultifrontalCholesky.factor: value {bad} is {data[bad]} (values must be finite)")
+        self._factor_all(self._check_values(data), None)
+
+    def factor_solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """:meth:`factor` then :meth:`solve`, with the forward substitution done inside
+        the factorisation (each front's step while its panel is in cache): the same
+        result as the two calls, with one pass fewer over the factor."""
+        data = self._check_values(data)
+        b = self._check_rhs(b)
+        y = self._factor_all(data, b)
+        self._backward_all(y)
+        return y
+
+    def _factor_all(self, data: np.ndarray, b: np.ndarray | None) -> np.ndarray | None:
+        """Factor (BLAS held to one thread per caller); with ``b``, return ``L^{-1} b``."""
         self._factored = False
+        fused = b is not None
+        y = b.copy() if fused else None
         with _BLAS_THREADS.limit(limits=1, user_api="blas"):
-            fail = self._factor_all(data)
+            if self._split is None:
+                fail = self._factor_range(data, 0, y)
+            else:
+                y_a = b.copy() if fused else None
+                job = self._in_worker(self._factor_range, data, 0, y_a)
+                fail_b = self._factor_range(data, 1, y)
+                fail = job.result() or fail_b
+                if not fail:
+                    ca, cb, root = self._split
+                    if fused:
+                        self._merge_forward(y, y_a, b)
+                    tmp = self._tmps[1]
+                    fail = _factor_root(root, data, self._indptr, self._orig_off, self._sn, self._fr_ptr,
+                                        self._rel_ptr, self._rel, self._l_ptr, self._lstore, self._arenas[0], ca,
+                                        self._arenas[1], cb, fused, y if fused else tmp, self._fronts, tmp)
         if fail:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (pivot of column {fail - 1} <= 0)")
         self._factored = True
+        return y
 
-    def _factor_all(self, data: np.ndarray) -> int:
-        if self._split is None:
-            fail = self._factor_range(data, 0)
-        else:
-            job = self._in_worker(self._factor_range, data, 0)
-            fail_b = self._factor_range(data, 1)
-            fail = job.result() or fail_b
-            if not fail:
-                ca, cb, root = self._split
-                fail = _factor_root(root, data, self._indptr, self._orig_off, self._sn, self._fr_ptr, self._rel_ptr,
-                                    self._rel, self._l_ptr, self._lstore, self._arenas[0], ca, self._arenas[1], cb)
-        return fail
+    def _merge_forward(self, y: np.ndarray, y_a: np.ndarray, b: np.ndarray) -> None:
+        """Combine the two subtrees' forward sweeps (``y_a`` from the first, ``y`` from the
+        second, both started from ``b``): each subtracted its contributions from its own
+        copy of the root's rows."""
+        _, _, root = self._split
+        e_a, e_b = int(self._sn[self._ranges[0][1]]), int(self._sn[root])
+        y[:e_a] = y_a[:e_a]
+        y[e_b:] += y_a[e_b:] - b[e_b:]
 
     def _sweep(self, kernel, y: np.ndarray, i: int) -> None:
         lo, hi = self._ranges[i]
@@ -733,28 +784,28 @@ class MultifrontalCholesky:
         """``A^{-1} b`` with the last factorisation (``b`` in elimination order)."""
         if not self._factored:
             raise RuntimeError("MultifrontalCholesky.solve before a successful factor()")
-        b = np.asarray(b, dtype=np.float64)
-        if b.shape != (self.n,):
-            raise ValueError(f"MultifrontalCholesky.solve: expected shape ({self.n},), got {b.shape}")
-        if self._split is None:
-            y = b.copy()
-            self._sweep(_forward, y, 0)
-            self._sweep(_backward, y, 0)
-            return y
-        _, cb, root = self._split
-        e_a, e_b = int(self._sn[self._ranges[0][1]]), int(self._sn[root])
-        y_a = b.copy()
+        b = self._check_rhs(b)
         y = b.copy()
-        job = self._in_worker(self._sweep, _forward, y_a, 0)
-        self._sweep(_forward, y, 1)
-        job.result()
-        # Each subtree subtracted its contributions from its own copy of the root's rows.
-        y[:e_a] = y_a[:e_a]
-        y[e_b:] += y_a[e_b:] - b[e_b:]
-        tmp = self._tmps[1]
-        _forward(y, root, root + 1, self._sn, self._fr_ptr, self._fronts, self._l_ptr, self._lstore, tmp)
-        _backward(y, root, root + 1, self._sn, self._fr_ptr, self._fronts, self._l_ptr, self._lstore, tmp)
+        if self._split is None:
+            self._sweep(_forward, y, 0)
+        else:
+            _, _, root = self._split
+            y_a = b.copy()
+            job = self._in_worker(self._sweep, _forward, y_a, 0)
+            self._sweep(_forward, y, 1)
+            job.result()
+            self._merge_forward(y, y_a, b)
+            _forward(y, root, root + 1, self._sn, self._fr_ptr, self._fronts, self._l_ptr, self._lstore, self._tmps[1])
+        self._backward_all(y)
+        return y
+
+    def _backward_all(self, y: np.ndarray) -> None:
+        """``y <- L^{-T} y``: the root, then the two subtrees in two threads."""
+        if self._split is None:
+            self._sweep(_backward, y, 0)
+            return
+        _, _, root = self._split
+        _backward(y, root, root + 1, self._sn, self._fr_ptr, self._fronts, self._l_ptr, self._lstore, self._tmps[1])
         job = self._in_worker(self._sweep, _backward, y, 0)
         self._sweep(_backward, y, 1)
         job.result()
-        return y

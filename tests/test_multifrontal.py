@@ -55,6 +55,12 @@ def check_solves(a: sp.spmatrix, order: np.ndarray, supernodes: np.ndarray, rng,
         ref = spla.spsolve(full, b)
         assert np.abs(x - ref).max() <= 1e-9 * max(1.0, np.abs(ref).max())
         assert np.abs(full @ x - b).max() <= 1e-9 * np.abs(b).max()
+    # The forward sweep fused into the factorisation: the same arithmetic, up to the
+    # compiler's freedom to reassociate sums (bit-identical from run to run all the same).
+    x_fused = chol.factor_solve(low.data, b)
+    np.testing.assert_allclose(x_fused, x, rtol=1e-13, atol=1e-13 * np.abs(x).max())
+    np.testing.assert_array_equal(chol.factor_solve(low.data, b), x_fused)
+    np.testing.assert_array_equal(chol.solve(b), x)
     return chol
 
 
