@@ -299,6 +299,16 @@ def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
             data[pos[(r - 1) * w + c]] = deg[r, c]
 
 
+@njit(cache=True, nogil=True)
+def _unknowns_into_map(y, inv, out):
+    """``out[1:-1]`` = the solution ``y`` (elimination order) in pixel order, clipped to [0, 1]
+    (the exact map lies in [0, 1]; rounding can step outside it by ~1e-16)."""
+    h, w = out.shape
+    for r in range(1, h - 1):
+        for c in range(w):
+            out[r, c] = min(max(y[inv[(r - 1) * w + c]], 0.0), 1.0)
+
+
 @dataclass
 class _GridSystem:
     """Everything reusable for one image shape: pattern, ordering, factorisation."""
@@ -442,8 +452,7 @@ class ConfidenceMapSolver:
         data = np.empty(sysm.indices.size)
         b = np.empty(sysm.n)
         _system_values(x, self.alpha, self.beta, self.gamma, sysm.pos, sysm.inv, data, b)
-        y = sysm.solve(data, b)
-        out[1:-1, :] = np.clip(y[sysm.inv], 0.0, 1.0).reshape(h - 2, w)
+        _unknowns_into_map(sysm.solve(data, b), sysm.inv, out)
         self._last = (x, out.copy())
         return out
 
