@@ -53,6 +53,8 @@ from numba.extending import intrinsic
 
 from sono_mj.exceptions import ConfidenceError, NotPositiveDefiniteError
 from sono_mj.multifrontal import MultifrontalCholesky
+from sono_mj.simd import LANES as _W
+from sono_mj.simd import ld, st, vabs, vhmax, vhmin, vload, vmax, vmin, vsub, vzero
 
 __all__ = ["ConfidenceMapSolver", "confidence_map", "nested_dissection", "roi_slices", "ROI_SHAPE", "ROI_REFERENCE_IMAGE"]
 
@@ -62,6 +64,8 @@ ROI_SHAPE = (110, 90)
 ROI_REFERENCE_IMAGE = (150, 150)
 
 _EPS = float(np.finfo(np.float64).eps)
+# Fused multiply-adds in the exponential's polynomial (half its instructions; also more accurate).
+_FAST_EXP = {"contract"}
 _WEIGHT_FLOOR = 1e-5
 _MODES = ("exact",)
 _ND_LEAF = 4  # nested-dissection leaf side (px); measured fastest (docs/confidence.md)
@@ -206,6 +210,77 @@ def _exp_nonpositive(x):
 
 
 @njit(cache=True, nogil=True)
+def _normalised_image(x, alpha, y):
+    """Steps 1-2 of the module docstring into ``y``; returns the largest absolute
+    difference across vertical edges and across all the others.
+
+    The reductions run on explicit vectors (:mod:`sono_mj.simd`): numba's own ``min``,
+    ``max`` and ``abs`` keep NaN semantics that stop LLVM from vectorising them (``x``
+    is finite, checked before). Minima and maxima are exact, so the result is the
+    same as that of plain loops.
+    """
+    h, w = x.shape
+    xf = x.ravel()
+    yf = y.ravel()
+    n = h * w
+    lo = ld(xf, 0)
+    hi = lo
+    i = 0
+    if n >= _W:
+        vlo = vload(xf, 0)
+        vhi = vlo
+        i = _W
+        while i + _W <= n:
+            v = vload(xf, i)
+            vlo = vmin(vlo, v)
+            vhi = vmax(vhi, v)
+            i += _W
+        lo = vhmin(vlo)
+        hi = vhmax(vhi)
+    while i < n:
+        lo = min(lo, ld(xf, i))
+        hi = max(hi, ld(xf, i))
+        i += 1
+    den0 = (hi - lo) + _EPS
+    for r in range(h):
+        att = 1.0 - np.exp(-alpha * (r / (h - 1)))
+        o = r * w
+        for c in range(w):
+            st(yf, o + c, (ld(xf, o + c) - lo) / den0 * att)
+    vmv = vzero()
+    vmo = vzero()  # horizontal, diagonal and anti-diagonal share the +gamma
+    mv = 0.0
+    mo = 0.0
+    for r in range(h):
+        o = r * w
+        c = 0
+        while c + _W <= w - 1:
+            vmo = vmax(vmo, vabs(vsub(vload(yf, o + c + 1), vload(yf, o + c))))
+            c += _W
+        while c < w - 1:
+            mo = max(mo, abs(ld(yf, o + c + 1) - ld(yf, o + c)))
+            c += 1
+        if r > 0:
+            u = o - w
+            c = 0
+            while c + _W <= w:
+                vmv = vmax(vmv, vabs(vsub(vload(yf, o + c), vload(yf, u + c))))
+                c += _W
+            while c < w:
+                mv = max(mv, abs(ld(yf, o + c) - ld(yf, u + c)))
+                c += 1
+            c = 0
+            while c + _W <= w - 1:
+                vmo = vmax(vmo, vabs(vsub(vload(yf, o + c + 1), vload(yf, u + c))))
+                vmo = vmax(vmo, vabs(vsub(vload(yf, o + c), vload(yf, u + c + 1))))
+                c += _W
+            while c < w - 1:
+                mo = max(mo, abs(ld(yf, o + c + 1) - ld(yf, u + c)), abs(ld(yf, o + c) - ld(yf, u + c + 1)))
+                c += 1
+    return max(mv, vhmax(vmv)), max(mo, vhmax(vmo))
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST_EXP)
 def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
     """Fill the confidence system of the (raw, finite, h >= 3) image ``x``.
 
@@ -219,24 +294,8 @@ def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
     h, w = x.shape
     nr = h - 2
     n = nr * w
-    lo = x.min()
-    den0 = (x.max() - lo) + _EPS
     y = np.empty((h, w))
-    for r in range(h):
-        att = 1.0 - np.exp(-alpha * (r / (h - 1)))
-        for c in range(w):
-            y[r, c] = (x[r, c] - lo) / den0 * att
-    mv = 0.0
-    mo = 0.0  # horizontal, diagonal and anti-diagonal share the +gamma
-    for r in range(h - 1):
-        for c in range(w):
-            mv = max(mv, abs(y[r + 1, c] - y[r, c]))
-    for r in range(h):
-        for c in range(w - 1):
-            mo = max(mo, abs(y[r, c + 1] - y[r, c]))
-    for r in range(h - 1):
-        for c in range(w - 1):
-            mo = max(mo, abs(y[r + 1, c + 1] - y[r, c]), abs(y[r + 1, c] - y[r, c + 1]))
+    mv, mo = _normalised_image(x, alpha, y)
     den1 = max(mv, mo) + _EPS
     m2 = mv / den1
     if w > 1:

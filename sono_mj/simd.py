@@ -11,8 +11,9 @@ instructions instead:
 * :data:`vec` is a numba type lowered to LLVM's ``<4 x double>`` (one AVX register);
   :func:`vload`/:func:`vstore` move four consecutive ``float64`` at an element offset of
   a 1-D array, :func:`vbcast` splats a scalar, :func:`vfnma` is ``c - a * b`` (LLVM's
-  ``fmuladd``: one FMA instruction where the CPU has it), :func:`vadd`, :func:`vmul`,
-  :func:`vhsum` (the sum of the four lanes).
+  ``fmuladd``: one FMA instruction where the CPU has it), :func:`vadd`, :func:`vsub`,
+  :func:`vmul`, :func:`vabs`, :func:`vmax`, :func:`vmin`, and the reductions of the four
+  lanes :func:`vhsum`, :func:`vhmax`, :func:`vhmin`.
 * :func:`ld`/:func:`st` read and write one element at an offset.
 
 None of them checks bounds: callers keep every offset inside the array. Tails of fewer
@@ -29,7 +30,10 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic, models, register_model
 
-__all__ = ["LANES", "vec", "vload", "vstore", "vbcast", "vzero", "vfnma", "vadd", "vmul", "vhsum", "ld", "st"]
+__all__ = [
+    "LANES", "vec", "vload", "vstore", "vbcast", "vzero", "vfnma", "vadd", "vsub", "vmul", "vabs", "vmax", "vmin",
+    "vhsum", "vhmax", "vhmin", "ld", "st",
+]
 
 #: Lanes of :data:`vec`.
 LANES = 4
@@ -136,6 +140,75 @@ def vmul(typingctx, a, b):
         return builder.fmul(args[0], args[1])
 
     return vec(a, b), codegen
+
+
+@intrinsic
+def vsub(typingctx, a, b):
+    """``a - b`` lane by lane."""
+
+    def codegen(context, builder, sig, args):
+        return builder.fsub(args[0], args[1])
+
+    return vec(a, b), codegen
+
+
+def _vector_intrinsic(name):
+    def codegen(context, builder, sig, args):
+        fnty = ir.FunctionType(_VT, [_VT] * len(args))
+        fn = cgutils.get_or_insert_function(builder.module, fnty, f"llvm.{name}.v{LANES}f64")
+        return builder.call(fn, list(args))
+
+    return codegen
+
+
+@intrinsic
+def vabs(typingctx, a):
+    """``|a|`` lane by lane."""
+    return vec(a), _vector_intrinsic("fabs")
+
+
+@intrinsic
+def vmax(typingctx, a, b):
+    """The larger of ``a`` and ``b`` lane by lane (finite inputs: no NaN semantics)."""
+    return vec(a, b), _vector_intrinsic("maxnum")
+
+
+@intrinsic
+def vmin(typingctx, a, b):
+    """The smaller of ``a`` and ``b`` lane by lane (finite inputs: no NaN semantics)."""
+    return vec(a, b), _vector_intrinsic("minnum")
+
+
+@intrinsic
+def vhmax(typingctx, v):
+    """The largest lane."""
+
+    def codegen(context, builder, sig, args):
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 2)
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.maxnum.f64")
+        lanes = [builder.extract_element(args[0], ir.Constant(_I32, k)) for k in range(LANES)]
+        while len(lanes) > 1:
+            half = len(lanes) // 2
+            lanes = [builder.call(fn, [lanes[k], lanes[k + half]]) for k in range(half)]
+        return lanes[0]
+
+    return types.float64(v), codegen
+
+
+@intrinsic
+def vhmin(typingctx, v):
+    """The smallest lane."""
+
+    def codegen(context, builder, sig, args):
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 2)
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.minnum.f64")
+        lanes = [builder.extract_element(args[0], ir.Constant(_I32, k)) for k in range(LANES)]
+        while len(lanes) > 1:
+            half = len(lanes) // 2
+            lanes = [builder.call(fn, [lanes[k], lanes[k + half]]) for k in range(half)]
+        return lanes[0]
+
+    return types.float64(v), codegen
 
 
 @intrinsic

@@ -207,9 +207,9 @@ def test_fast_exponential_matches_numpy():
     """The vectorisable exp of the edge weights: within 2 ulp of NumPy's on [-700, 0]."""
     from numba import njit
 
-    from sono_mj.confidence import _exp_nonpositive
+    from sono_mj.confidence import _FAST_EXP, _exp_nonpositive
 
-    @njit
+    @njit(fastmath=_FAST_EXP)  # as compiled into the weights kernel
     def apply(x):
         out = np.empty_like(x)
         for i in range(x.size):
