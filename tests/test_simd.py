@@ -50,3 +50,26 @@ def test_scalar_access_reads_and_writes_one_element():
         return ld(x, i)
 
     assert read_int(ints, 4) == 4
+
+
+def test_reductions_and_lane_wise_min_max_abs():
+    from sono_mj.simd import vabs, vhmax, vhmin, vmax, vmin, vsub
+
+    @njit(cache=False)
+    def run(a, b, out):
+        x = vload(a, 0)
+        y = vload(b, 0)
+        vstore(out, 0, vabs(vsub(x, y)))
+        vstore(out, LANES, vmax(x, y))
+        vstore(out, 2 * LANES, vmin(x, y))
+        return vhmax(x), vhmin(x)
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=LANES)
+    b = rng.normal(size=LANES)
+    out = np.empty(3 * LANES)
+    hi, lo = run(a, b, out)
+    np.testing.assert_array_equal(out[:LANES], np.abs(a - b))
+    np.testing.assert_array_equal(out[LANES: 2 * LANES], np.maximum(a, b))
+    np.testing.assert_array_equal(out[2 * LANES:], np.minimum(a, b))
+    assert (hi, lo) == (a.max(), a.min())
