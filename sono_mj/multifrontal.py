@@ -89,8 +89,8 @@ _BLAS_THREADS = ThreadpoolController()
 
 # Fronts whose partial factorisation costs fewer multiply-adds than this use the compiled
 # loops, larger ones LAPACK/BLAS: the loops beat OpenBLAS's single-threaded dpotrf/dtrsm/
-# dsyrk on every front of the 150 x 150 grid (at 150 x 150 only the top front, always
-# LAPACK, is left; at 300 x 300 the crossover lies between 1e6 and 3e6; docs/confidence.md).
+# dsyrk on every front of the 150 x 150 grid, so there none uses BLAS; at 300 x 300 the
+# crossover lies between 1e6 and 3e6 (docs/confidence.md).
 _BLAS_MIN_WORK = 3e6
 # Below this many unknowns the two-thread split costs more than it saves.
 _PARALLEL_MIN_N = 2000
@@ -412,7 +412,7 @@ def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, allo
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l_ptr, lstore, block_a, ca, block_b, cb,
-                 fused, y, fronts, tmp):
+                 use_blas, fused, y, fronts, tmp):
     """Assemble the root (no update block) from A and the update blocks of its two
     subtrees' roots ``ca``/``cb`` (each at the start of its own arena), then factor it
     (and, with ``fused``, do its forward substitution step)."""
@@ -428,7 +428,10 @@ def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l
     for ch, buf in ((ca, block_a), (cb, block_b)):
         rc = fr_ptr[ch + 1] - fr_ptr[ch] - (sn_start[ch + 1] - sn_start[ch])
         _extend_add(buf, 0, rc, rel, rel_ptr[ch], lstore, po, empty, 0, m, s)
-    fail = _partial_factor_blas(lstore, po, empty, 0, m, s, chars, ints, alpha)
+    if use_blas:
+        fail = _partial_factor_blas(lstore, po, empty, 0, m, s, chars, ints, alpha)
+    else:
+        fail = _partial_factor_loops(lstore, po, empty, 0, m, s)
     if fail != 0:
         return st_ + fail
     if fused:
@@ -761,7 +764,8 @@ class MultifrontalCholesky:
                     tmp = self._tmps[1]
                     fail = _factor_root(root, data, self._indptr, self._orig_off, self._sn, self._fr_ptr,
                                         self._rel_ptr, self._rel, self._l_ptr, self._lstore, self._arenas[0], ca,
-                                        self._arenas[1], cb, fused, y if fused else tmp, self._fronts, tmp)
+                                        self._arenas[1], cb, self._use_blas[root], fused, y if fused else tmp,
+                                        self._fronts, tmp)
         if fail:
             raise NotPositiveDefiniteError(f"matrix is not positive definite (pivot of column {fail - 1} <= 0)")
         self._factored = True

@@ -74,15 +74,16 @@ def test_nested_dissection_grids_match_spsolve(shape):
 
 
 @needs_two_cores
-def test_two_thread_split_matches_serial_and_repeats_bit_for_bit():
+@pytest.mark.parametrize("blas_min_work", [0.0, float("inf")])  # the top front by LAPACK or by the loops
+def test_two_thread_split_matches_serial_and_repeats_bit_for_bit(blas_min_work):
     rng = np.random.default_rng(7)
     shape = (46, 50)  # 2300 unknowns: above the split threshold
     a = grid_laplacian(*shape, rng)
     order, supernodes = nested_dissection(*shape)
-    par = check_solves(a, order, supernodes, rng)
+    par = check_solves(a, order, supernodes, rng, blas_min_work=blas_min_work)
     assert par.parallel
     low = lower_csc(a, order)
-    ser = MultifrontalCholesky(low.indptr, low.indices, supernodes, parallel=False)
+    ser = MultifrontalCholesky(low.indptr, low.indices, supernodes, parallel=False, blas_min_work=blas_min_work)
     ser.factor(low.data)
     b = rng.normal(size=a.shape[0])
     x_par = par.solve(b)
