@@ -3,8 +3,10 @@
 For a symmetric positive definite ``A`` whose pattern is fixed and whose values change
 (the confidence-map system of every image of one shape), :class:`MultifrontalCholesky`
 does the symbolic work once and each numeric factorisation ``A = L L^T`` and solve in
-compiled code (numba), with the dense kernels of large fronts in BLAS/LAPACK (SciPy's
-``cython_blas``/``cython_lapack``, the OpenBLAS SciPy ships).
+compiled code (numba), the dense kernels written on explicit 4-lane vectors
+(:mod:`sono_mj.simd`); only fronts above ``blas_min_work`` multiply-adds go to BLAS/LAPACK
+(SciPy's ``cython_blas``/``cython_lapack``, the OpenBLAS SciPy ships), which on the
+confidence grids means none at 150 x 150 and the top few at 300 x 300.
 
 The method (Duff & Reid 1983; Liu, SIAM Review 34(1), 1992). The columns, already in
 elimination order, are partitioned into *supernodes* ``S_t`` = ``[start_t, end_t)`` of
@@ -37,6 +39,14 @@ block likewise ``(r, r)``.
 
 Solves run the same tree: ``L y = b`` in elimination order (per supernode: a triangular
 solve with ``L11``, then ``y[R_t] -= L21 y[S_t]``), ``L^T x = y`` in reverse.
+:meth:`MultifrontalCholesky.factor_solve` does each front's forward step right after
+its factorisation, while its panel is still in cache.
+
+Kernels. A front's partial factorisation is right-looking by blocks of four pivot
+columns, the trailing columns updated four at a time (each pivot vector loaded once
+for four columns). The extend-add scatters entry by entry through the relative
+indices (cheaper, measured, than adding the runs of consecutive positions as vector
+pieces at these sizes).
 
 Threads. Under a root with two children (nested dissection's top separator) the two
 subtrees share nothing until the root: the first is factored (and swept) on a worker
