@@ -384,7 +384,7 @@ class _GridSystem:
     _full_map: np.ndarray | None = None  # full symmetric CSC data = lower data[_full_map]
 
     @classmethod
-    def build(cls, shape: tuple[int, int], backend: str) -> "_GridSystem":
+    def build(cls, shape: tuple[int, int], backend: str, parallel: bool = True) -> "_GridSystem":
         h, w = shape
         nr = h - 2
         n = nr * w
@@ -412,7 +412,7 @@ class _GridSystem:
         sysm = cls(shape=shape, n=n, inv=inv.astype(np.int32), pos=pos.astype(np.int32), indptr=indptr,
                    indices=row_s, backend=backend)
         if backend == "multifrontal":
-            sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes)
+            sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes, parallel=parallel)
         else:
             # Full symmetric CSC of P A P^T for SuperLU (natural column order).
             lower = np.arange(row_s.size)
@@ -449,6 +449,10 @@ class ConfidenceMapSolver:
         gamma: penalty added to horizontal and diagonal edge differences.
         mode: ``"exact"`` -- the Dirichlet problem solved by a direct sparse Cholesky
             factorisation (agrees with MONAI to ~1e-11).
+        parallel: factor the two halves of the grid on two threads (when the process
+            may use two cores). Pass False where several processes already share the
+            cores, e.g. one environment per worker process: the result is the same to
+            rounding, one map takes ~2x as long, and the cores are not oversubscribed.
 
     ``solver(image)`` returns the (h, w) float64 map in [0, 1]; ``solver.roi_mean(image)``
     the mean over :func:`roi_slices` (the paper's c_t). For each new image shape the
@@ -463,7 +467,9 @@ class ConfidenceMapSolver:
             non-finite image.
     """
 
-    def __init__(self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05, mode: str = "exact") -> None:
+    def __init__(
+        self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05, mode: str = "exact", parallel: bool = True
+    ) -> None:
         for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
             if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(float(value)):
                 raise ConfidenceError(f"confidence parameter {name} must be a finite number, got {value!r}")
@@ -475,6 +481,7 @@ class ConfidenceMapSolver:
         self.beta = float(beta)
         self.gamma = float(gamma)
         self.mode = mode
+        self.parallel = bool(parallel)
         #: "multifrontal" (sono_mj.multifrontal) or "superlu" (SciPy, same ordering; the slower
         #: reference the benchmark and the tests compare against).
         self.backend = "multifrontal"
@@ -492,7 +499,7 @@ class ConfidenceMapSolver:
     def _system(self, shape: tuple[int, int]) -> _GridSystem:
         sysm = self._systems.get(shape)
         if sysm is None:
-            sysm = _GridSystem.build(shape, self.backend)
+            sysm = _GridSystem.build(shape, self.backend, self.parallel)
             self._systems[shape] = sysm
         return sysm
 

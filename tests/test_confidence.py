@@ -250,3 +250,11 @@ def test_repeated_image_reuses_the_last_map():
     np.testing.assert_array_equal(s(a), ma)
     assert np.abs(s(b) - reference(b)).max() <= TOL
     assert s.roi_mean(b) == pytest.approx(float(reference(b)[roi_slices(b.shape)].mean()), abs=TOL)
+
+
+def test_single_threaded_solver_gives_the_same_map():
+    img = bone_like((150, 150), np.random.default_rng(21))
+    two = ConfidenceMapSolver()
+    one = ConfidenceMapSolver(parallel=False)
+    np.testing.assert_allclose(one(img), two(img), rtol=0, atol=1e-12)
+    assert not one._system(img.shape)._chol.parallel

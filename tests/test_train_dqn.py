@@ -203,3 +203,13 @@ def test_smoke_run_robot_iiwa(tmp_path: Path, phantom_file: str) -> None:
     if importlib.util.find_spec("sono_mj.backends.iiwa") is None:
         pytest.skip("sono_mj.backends.iiwa (the KUKA iiwa backend) does not exist yet")
     _smoke(tmp_path, "iiwa", phantom_file, "--max-steps", "10", "--pretrain-demos", "40", "--iterations", "5", "--checkpoint-interval", "20")
+
+
+def test_worker_processes_get_single_threaded_confidence_maps():
+    from train.dqn import env_kwargs
+
+    cfg = Config(conf=True, num_envs=2)
+    assert env_kwargs(cfg, "train", 2)["confidence_options"] == {"parallel": False}
+    assert "confidence_options" not in env_kwargs(cfg, "train", 1)  # one process: two threads per map
+    assert "confidence_options" not in env_kwargs(replace(cfg, vector="sync"), "train", 2)
+    assert "confidence_options" not in env_kwargs(replace(cfg, conf=False), "train", 2)

@@ -188,13 +188,17 @@ def resolve_config(explicit: dict[str, Any], base: dict[str, Any] | None = None)
 
 
 # ====================================================================== environments
-def env_kwargs(cfg: Config, mode: str) -> dict[str, Any]:
-    """Keyword arguments of ``gymnasium.make(cfg.env_id, ...)``."""
-    return dict(
+def env_kwargs(cfg: Config, mode: str, num_envs: int = 1) -> dict[str, Any]:
+    """Keyword arguments of ``gymnasium.make(cfg.env_id, ...)`` for one of ``num_envs``."""
+    kwargs = dict(
         volumes=list(cfg.volumes) if cfg.volumes else None, setting=cfg.setting, split="train",
         voxel_mm=cfg.voxel_mm, robot=cfg.robot, confidence=cfg.conf, mode=mode, probe=cfg.probe,
         image_shape=tuple(cfg.image_shape), frame_stack=cfg.frame_stack, max_steps=cfg.max_steps,
     )
+    if num_envs > 1 and cfg.vector != "sync" and cfg.conf:
+        # One process per environment already uses the cores: one thread per confidence map.
+        kwargs["confidence_options"] = {"parallel": False}
+    return kwargs
 
 
 def _make_env(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
@@ -207,7 +211,7 @@ def _make_env(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
 def make_vector_env(cfg: Config, mode: str = "train", num_envs: int | None = None) -> VectorEnv:
     """``num_envs`` environments; resets are explicit (autoreset disabled, see :class:`Rollout`)."""
     n = cfg.num_envs if num_envs is None else num_envs
-    thunks = [partial(_make_env, cfg.env_id, env_kwargs(cfg, mode)) for _ in range(n)]
+    thunks = [partial(_make_env, cfg.env_id, env_kwargs(cfg, mode, n)) for _ in range(n)]
     if n == 1 or cfg.vector == "sync":
         return SyncVectorEnv(thunks, autoreset_mode=AutoresetMode.DISABLED)
     return AsyncVectorEnv(thunks, autoreset_mode=AutoresetMode.DISABLED)
