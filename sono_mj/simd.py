@@ -179,50 +179,43 @@ def vmin(typingctx, a, b):
     return vec(a, b), _vector_intrinsic("minnum")
 
 
-@intrinsic
-def vhmax(typingctx, v):
-    """The largest lane."""
+def _lane_reduction(combine):
+    """Codegen reducing a vector's lanes pairwise, ``combine(builder, x, y)`` per pair."""
 
     def codegen(context, builder, sig, args):
-        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 2)
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.maxnum.f64")
         lanes = [builder.extract_element(args[0], ir.Constant(_I32, k)) for k in range(LANES)]
         while len(lanes) > 1:
             half = len(lanes) // 2
-            lanes = [builder.call(fn, [lanes[k], lanes[k + half]]) for k in range(half)]
+            lanes = [combine(builder, lanes[k], lanes[k + half]) for k in range(half)]
         return lanes[0]
 
-    return types.float64(v), codegen
+    return codegen
+
+
+def _scalar_intrinsic(name):
+    def combine(builder, x, y):
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 2)
+        return builder.call(cgutils.get_or_insert_function(builder.module, fnty, f"llvm.{name}.f64"), [x, y])
+
+    return combine
+
+
+@intrinsic
+def vhmax(typingctx, v):
+    """The largest lane."""
+    return types.float64(v), _lane_reduction(_scalar_intrinsic("maxnum"))
 
 
 @intrinsic
 def vhmin(typingctx, v):
     """The smallest lane."""
-
-    def codegen(context, builder, sig, args):
-        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 2)
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.minnum.f64")
-        lanes = [builder.extract_element(args[0], ir.Constant(_I32, k)) for k in range(LANES)]
-        while len(lanes) > 1:
-            half = len(lanes) // 2
-            lanes = [builder.call(fn, [lanes[k], lanes[k + half]]) for k in range(half)]
-        return lanes[0]
-
-    return types.float64(v), codegen
+    return types.float64(v), _lane_reduction(_scalar_intrinsic("minnum"))
 
 
 @intrinsic
 def vhsum(typingctx, v):
     """The sum of the lanes, ``(v0 + v2) + (v1 + v3)``."""
-
-    def codegen(context, builder, sig, args):
-        lanes = [builder.extract_element(args[0], ir.Constant(_I32, k)) for k in range(LANES)]
-        while len(lanes) > 1:
-            half = len(lanes) // 2
-            lanes = [builder.fadd(lanes[k], lanes[k + half]) for k in range(half)]
-        return lanes[0]
-
-    return types.float64(v), codegen
+    return types.float64(v), _lane_reduction(lambda builder, x, y: builder.fadd(x, y))
 
 
 @intrinsic
