@@ -258,3 +258,10 @@ def test_single_threaded_solver_gives_the_same_map():
     one = ConfidenceMapSolver(parallel=False)
     np.testing.assert_allclose(one(img), two(img), rtol=0, atol=1e-12)
     assert not one._system(img.shape)._chol.parallel
+
+
+def test_non_contiguous_images_give_the_same_map():
+    img = bone_like((60, 50), np.random.default_rng(5))
+    ref = ConfidenceMapSolver()(img)
+    for view in (np.asfortranarray(img), np.repeat(img, 2, axis=1)[:, ::2], np.asfortranarray(img.astype(np.float32))):
+        np.testing.assert_array_equal(ConfidenceMapSolver()(view), ref)
