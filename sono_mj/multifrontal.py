@@ -329,8 +329,9 @@ def _partial_factor_loops(lstore, po, arena, bo, m, s):
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _assemble(data, indptr, orig_off, st_, s, m, lstore, po, arena, bo):
-    """Zero the lower triangles of a front's panel (at ``lstore[po]``) and block (at
-    ``arena[bo]``), add A's columns ``st_ : st_ + s``."""
+    """Zero a front's panel (``s x m`` at ``lstore[po]``) and block (``r x r`` at
+    ``arena[bo]``), each in one pass (unused upper triangles included: fewer, longer
+    loops), then add A's columns ``st_ : st_ + s``."""
     r = m - s
     _zero(lstore, po, s * m)
     _zero(arena, bo, r * r)
