@@ -25,7 +25,8 @@ and a partial factorisation
     U_t = F22 - L21 L21^T,
 
 gives the columns ``S_t`` of ``L`` (``[L11; L21]``) and the update matrix ``U_t`` that the
-parent absorbs. Only lower triangles are ever formed.
+parent absorbs. Only lower triangles are ever read (the four-column update also writes a
+few entries just above the diagonal, into storage that is not used).
 
 Storage. Front ``t`` is split into its *panel*, the columns ``S_t`` (``F11`` and ``F21``),
 kept where they stay as part of ``L``, and its *update block* ``F22`` (``|R_t|^2``), kept on
