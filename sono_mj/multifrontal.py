@@ -451,15 +451,21 @@ def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l
     return 0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _front_layout(t, sn_start, fr_ptr, l_ptr):
+    """Front ``t``'s first column, ``s``, ``m``, ``r``, its panel's offset in the factor
+    storage and the position of its rows ``R_t`` in ``fronts``."""
+    st_ = sn_start[t]
+    s = sn_start[t + 1] - st_
+    m = fr_ptr[t + 1] - fr_ptr[t]
+    return st_, s, m, m - s, l_ptr[t], fr_ptr[t] + s
+
+
 @njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
 def _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """The forward substitution step of supernode ``t``: ``y_S <- L11^{-1} y_S`` column by
     column, then ``u = L21 y_S`` (four columns per pass over ``u``) and ``y[R] -= u``."""
-    st_ = sn_start[t]
-    s = sn_start[t + 1] - st_
-    m = fr_ptr[t + 1] - fr_ptr[t]
-    r = m - s
-    po = l_ptr[t]
+    st_, s, m, r, po, f0 = _front_layout(t, sn_start, fr_ptr, l_ptr)
     for j in range(s):
         pj = po + j * m
         xj = ld(y, st_ + j) / ld(lstore, pj + j)
@@ -488,7 +494,6 @@ def _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     while j < s:
         _axpy(tmp, 0, lstore, po + j * m + s, ld(y, st_ + j), r)
         j += 1
-    f0 = fr_ptr[t] + s
     for i in range(r):
         q = fronts[f0 + i]
         st(y, q, ld(y, q) + ld(tmp, i))
@@ -509,12 +514,7 @@ def _backward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     pass over ``y[R]``), then ``y_S <- L11^{-T} y_S`` from the last column back.
     """
     for t in range(hi - 1, lo - 1, -1):
-        st_ = sn_start[t]
-        s = sn_start[t + 1] - st_
-        m = fr_ptr[t + 1] - fr_ptr[t]
-        r = m - s
-        po = l_ptr[t]
-        f0 = fr_ptr[t] + s
+        st_, s, m, r, po, f0 = _front_layout(t, sn_start, fr_ptr, l_ptr)
         for i in range(r):
             st(tmp, i, ld(y, fronts[f0 + i]))
         j = 0
