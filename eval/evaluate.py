@@ -82,14 +82,16 @@ def make_env(
     volumes: Sequence[Volume | str | Path] | None = None,
     voxel_mm: float = 0.5,
     max_steps: int = 120,
+    split: str = "test",
     **env_kwargs: Any,
 ) -> gym.Env:
-    """The test environment: the setting's test split (or ``volumes``), test-time rules."""
+    """The test environment: the setting's test split (or ``volumes``; ``split="train"``
+    for the training volumes, to see overfitting), test-time rules."""
     return gym.make(
         ENV_ID,
         volumes=volumes,
         setting=setting,
-        split="test",
+        split=split,
         voxel_mm=voxel_mm,
         robot=robot,
         mode="test",
@@ -218,6 +220,7 @@ def evaluate(
     max_volumes: int | None = None,
     progress: bool = True,
     env_kwargs: dict[str, Any] | None = None,
+    split: str = "test",
 ) -> Evaluation:
     """Evaluate ``policies`` = ``[(policy, kind, source), ...]`` on the same test cases.
 
@@ -234,7 +237,7 @@ def evaluate(
         kwargs.update(policy.env_kwargs)
         key = json.dumps(kwargs, sort_keys=True, default=str)
         if key not in envs:
-            envs[key] = make_env(setting, robot, volumes, voxel_mm, max_steps, **kwargs)
+            envs[key] = make_env(setting, robot, volumes, voxel_mm, max_steps, split, **kwargs)
         return envs[key]
 
     first = env_for(policies[0][0])
@@ -266,7 +269,7 @@ def evaluate(
     volume_names = [first.unwrapped.get_volume(i).name for i in range(num_volumes)]
     protocol = {
         "setting": setting,
-        "split": "test",
+        "split": split,
         "robot": robot,
         "seed": seed,
         "data": data_source(first, volumes),

@@ -27,16 +27,23 @@ from sono_mj.volume import Volume, load_volume
 ENV_ID = "SonoMJ/ProbeNav-v0"
 
 
-def default_volumes(setting: str = "intra", split: str = "train", voxel_mm: float = 0.5, seed: int = 0) -> list[Volume]:
+def default_volumes(setting: str = "intra", split: str = "train", voxel_mm: float = 0.5, seed: int = 0,
+                    extra_patients: int = 0) -> list[Volume]:
     """The built-in data: the synthetic cohort's split, or the analytic phantom when the
-    cohort module is not available."""
+    cohort module is not available; ``extra_patients`` fresh generated patients join a
+    training split."""
     try:
-        from sono_mj.cohort import load_split
+        from sono_mj.cohort import load_extra_patients, load_split
     except ImportError:
         from sono_mj.phantom import phantom_volumes
 
         return phantom_volumes(2)
-    return load_split(setting=setting, part=split, seed=seed, voxel_mm=voxel_mm)
+    volumes = load_split(setting=setting, part=split, seed=seed, voxel_mm=voxel_mm)
+    if extra_patients:
+        if split != "train":
+            raise ConfigurationError(f"extra patients are training data; split is {split!r}")
+        volumes += load_extra_patients(extra_patients, seed=seed, voxel_mm=voxel_mm)
+    return volumes
 
 
 class ProbeNavEnv(gym.Env):
@@ -70,6 +77,7 @@ class ProbeNavEnv(gym.Env):
         split: str = "train",
         voxel_mm: float = 0.5,
         cohort_seed: int = 0,
+        extra_patients: int = 0,
         robot: str = "none",
         robot_options: dict[str, Any] | None = None,
         confidence: bool = False,
@@ -92,7 +100,7 @@ class ProbeNavEnv(gym.Env):
         self.probe = make_probe(probe, shape=tuple(image_shape), **(probe_options or {}))
         self.frame_stack = int(frame_stack)
 
-        self._sources = list(volumes) if volumes is not None else default_volumes(setting, split, voxel_mm, cohort_seed)
+        self._sources = list(volumes) if volumes is not None else default_volumes(setting, split, voxel_mm, cohort_seed, extra_patients)
         if not self._sources:
             raise ConfigurationError("the environment needs at least one volume")
         self._volumes: dict[int, Volume] = {}
@@ -223,6 +231,13 @@ class ProbeNavEnv(gym.Env):
         if self.task is None:
             raise ConfigurationError("call reset() before expert_action()")
         return self.task.expert_action()
+
+    def expert_scores(self) -> np.ndarray:
+        """The expert's one-step score of every action (see
+        :meth:`sono_mj.task.NavigationTask.action_scores`); its argmax is :meth:`expert_action`."""
+        if self.task is None:
+            raise ConfigurationError("call reset() before expert_scores()")
+        return self.task.action_scores()
 
     @property
     def image(self) -> np.ndarray | None:

@@ -256,18 +256,23 @@ class NavigationTask:
             float(np.clip((t0 - t1) / self.theta_step, -1.0, 1.0)),
         )
 
-    def expert_action(self) -> int:
-        """The paper's expert: the action maximising the one-step delta_d + delta_theta
-        of the commanded pose (tilt-violating actions score the penalty); ties go to the
-        lowest index."""
-        scores = []
+    def action_scores(self) -> np.ndarray:
+        """The expert's score of each action from the current commanded pose: the one-step
+        ``delta_d + delta_theta`` of the commanded pose, or the tilt penalty for an action
+        that would exceed the tilt limit. Shape ``(NUM_ACTIONS,)``."""
+        scores = np.empty(NUM_ACTIONS)
         for action in range(NUM_ACTIONS):
             proposal = self.propose(action)
             if proposal.tilt_violated:
-                scores.append(self.config.tilt_penalty)
+                scores[action] = self.config.tilt_penalty
             else:
-                scores.append(sum(self.pose_improvement(self.commanded, proposal.commanded)))  # type: ignore[arg-type]
-        return int(np.argmax(scores))
+                scores[action] = sum(self.pose_improvement(self.commanded, proposal.commanded))  # type: ignore[arg-type]
+        return scores
+
+    def expert_action(self) -> int:
+        """The paper's expert: the argmax of :meth:`action_scores`; ties go to the lowest
+        index."""
+        return int(np.argmax(self.action_scores()))
 
     def is_success(self, pose: ProbePose) -> bool:
         d, t = self.errors(pose)

@@ -82,6 +82,7 @@ class Config:
     num_envs: int = _arg(1, "parallel environments (worker processes when > 1)")
     vector: str = _arg("async", "vector env kind when num_envs > 1", choices=("async", "sync"))
     threads: int = _arg(0, "torch CPU threads (0: torch's default)")
+    channels_last: bool = _arg(True, "NHWC memory layout for the networks (faster convolutions on CPU)")
     # -- environment
     env_id: str = _arg("SonoMJ/ProbeNav-v0", "gymnasium id of the environment")
     volumes: tuple[str, ...] | None = _arg(None, "volume files instead of the built-in cohort", type=str, nargs="+")
@@ -114,6 +115,20 @@ class Config:
     pretrain_lr: float = _arg(1e-2, "pre-training learning rate")
     margin: float = _arg(0.8, "DQfD large-margin l(a_E, a) for a != a_E")
     margin_weight: float = _arg(1.0, "weight of the large-margin term in pre-training")
+    # -- learning from fewer samples (all off in the paper preset; docs/training.md measures each)
+    double: bool = _arg(False, "Double DQN target: the online network picks a', the target network values it")
+    n_step: int = _arg(1, "n-step returns (1: the paper's one-step TD target)")
+    dueling: bool = _arg(False, "dueling head: Q = V + A - mean(A)")
+    head_norm: bool = _arg(True, "SonoNet-16's batch norm on the Q outputs (the published network has it)")
+    expert_labels: bool = _arg(False, "the expert's action at every agent state supervises the large-margin term during RL (DAgger-style)")
+    expert_label_weight: float = _arg(1.0, "weight of the large-margin term on expert labels during RL")
+    augment: bool = _arg(False, "augment sampled states: gain, contrast, speckle re-draw, small shifts (train/augment.py)")
+    extra_patients: int = _arg(0, "fresh virtual patients from the cohort generator beside the training volumes (never a test subject)")
+    # -- learning curves on the test split (never used to pick a checkpoint)
+    curve_interval: int = _arg(0, "interaction steps between learning-curve evaluations (0: none)")
+    curve_volumes: int = _arg(4, "volumes per learning-curve point (x 3 seeded starts), test split and training volumes")
+    test_eval: bool = _arg(True, "final greedy / random / expert evaluation on the setting's test split (eval.evaluate's protocol)")
+    test_eval_volumes: int = _arg(0, "test volumes of the final evaluation (0: all, 24 cases)")
     # -- logging, checkpoints, evaluation
     checkpoint_interval: int = _arg(20_000, "interaction steps (and pre-training updates x train_frequency) between checkpoints")
     checkpoint_keep: int = _arg(2, "complete checkpoints kept")
@@ -149,7 +164,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         pretrain_demos=200, pretrain_updates=20, buffer_size=1_000, demo_init=100,
         iterations=30, target_update_interval=10, eps_decay_steps=300,
         lr_boundaries=(10, 20, 25), lr_values=(1e-2, 1e-3, 5e-4, 1e-4),
-        checkpoint_interval=150, log_interval=5, eval_episodes=2,
+        checkpoint_interval=150, log_interval=5, eval_episodes=2, test_eval_volumes=1,
     ),
 }
 
@@ -195,6 +210,8 @@ def env_kwargs(cfg: Config, mode: str, num_envs: int = 1) -> dict[str, Any]:
         voxel_mm=cfg.voxel_mm, robot=cfg.robot, confidence=cfg.conf, mode=mode, probe=cfg.probe,
         image_shape=tuple(cfg.image_shape), frame_stack=cfg.frame_stack, max_steps=cfg.max_steps,
     )
+    if cfg.extra_patients and not cfg.volumes:
+        kwargs["extra_patients"] = cfg.extra_patients
     if num_envs > 1 and cfg.vector != "sync" and cfg.conf:
         # One process per environment already uses the cores: one thread per confidence map.
         kwargs["confidence_options"] = {"parallel": False}
@@ -268,11 +285,23 @@ class Rollout:
         self.obs = obs
         return obs
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    def restart(self) -> np.ndarray:
+        """End every environment's current episode here (nothing is stored for it) and
+        begin its next one: the first RL episode does not continue an expert's episode."""
+        self.episode += 1
+        obs, info = self.envs.reset(seed=self._seeds())
+        for i in range(self.n):
+            self._begin(i, obs, info)
+        self.obs = obs
+        return obs
+
+    def step(self, actions: np.ndarray, expert_actions: np.ndarray | None = None) -> tuple[np.ndarray, list[dict[str, Any]]]:
         """One step of every environment; finished episodes are reset at once.
 
-        Returns the next observations (first observations of the new episodes where one
-        ended) and a summary dict per finished episode.
+        ``expert_actions``: the expert's action in each current observation, stored with
+        the transition (the large-margin term's labels). Returns the next observations
+        (first observations of the new episodes where one ended) and a summary dict per
+        finished episode.
         """
         actions = np.asarray(actions, dtype=np.int64)
         next_obs, rewards, terminated, truncated, info = self.envs.step(actions)
@@ -289,7 +318,7 @@ class Rollout:
                 st["conf_sum"] += float(c)
                 st["conf_n"] += 1
             if self.replay is not None:
-                self.replay.add(i, a, r, bool(terminated[i]), next_obs[i])
+                self.replay.add(i, a, r, bool(terminated[i]), next_obs[i], -1 if expert_actions is None else int(expert_actions[i]))
             if terminated[i] or truncated[i]:
                 pos = float(_info_value(info, "position_error_mm", i, math.nan))
                 ori = float(_info_value(info, "orientation_error_deg", i, math.nan))
@@ -347,10 +376,23 @@ class Rollout:
 
 
 # ====================================================================== losses
-def td_targets(target_net: torch.nn.Module, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor, gamma: float) -> torch.Tensor:
-    """``r + gamma * (1 - terminated) * max_a' Q_target(s', a')``."""
+def td_targets(target_net: torch.nn.Module, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
+               discounts: torch.Tensor, online_net: torch.nn.Module | None = None) -> torch.Tensor:
+    """``r + discount * (1 - terminated) * Q_target(s', a')`` with ``a' = argmax Q_target(s', .)``
+    (DQN) or, given ``online_net``, ``a' = argmax Q_online(s', .)`` (Double DQN, van Hasselt
+    et al. 2016; the online network in eval mode). ``discount`` is ``gamma ** m`` for an
+    ``m``-step return ``r``."""
     with torch.no_grad():
-        return rewards + gamma * (1.0 - terminated) * target_net(next_obs).max(dim=1).values
+        q_next = target_net(next_obs)
+        if online_net is None:
+            best = q_next.max(dim=1).values
+        else:
+            was_training = online_net.training
+            online_net.eval()
+            choice = online_net(next_obs).argmax(dim=1, keepdim=True)
+            online_net.train(was_training)
+            best = q_next.gather(1, choice).squeeze(1)
+        return rewards + discounts * (1.0 - terminated) * best
 
 
 def td_loss(q_sa: torch.Tensor, targets: torch.Tensor, kind: str) -> torch.Tensor:
@@ -365,27 +407,38 @@ def large_margin_loss(q_all: torch.Tensor, expert_actions: torch.Tensor, margin:
 
 
 def dqn_update(q_net: torch.nn.Module, target_net: torch.nn.Module, optimizer: torch.optim.Optimizer, replay: ReplayMemory,
-               cfg: Config, device: torch.device, lr: float, margin_weight: float = 0.0) -> dict[str, float]:
-    """One gradient step on a sampled minibatch: TD loss (+ large-margin term in pre-training)."""
-    batch = replay.sample(cfg.batch_size)
+               cfg: Config, device: torch.device, lr: float, margin_weight: float = 0.0,
+               augment: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, float]:
+    """One gradient step on a sampled minibatch: TD loss (``cfg.n_step``-step, Double DQN
+    with ``cfg.double``) + ``margin_weight`` x the large-margin term on the transitions
+    that carry an expert label (all demonstrations; agent transitions with
+    ``cfg.expert_labels``). ``augment`` transforms the uint8 states before the networks."""
+    batch = replay.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
     obs = torch.from_numpy(batch.obs).to(device)
     next_obs = torch.from_numpy(batch.next_obs).to(device)
+    if augment is not None:
+        obs, next_obs = augment(obs), augment(next_obs)
     actions = torch.from_numpy(batch.actions).to(device)
     rewards = torch.from_numpy(batch.rewards).to(device)
     terminated = torch.from_numpy(batch.terminated).to(device)
+    discounts = torch.from_numpy(batch.discounts).to(device)
     for group in optimizer.param_groups:
         group["lr"] = lr
+    targets = td_targets(target_net, rewards, next_obs, terminated, discounts, q_net if cfg.double else None)
     q_net.train()
     q_all = q_net(obs)
     q_sa = q_all.gather(1, actions[:, None]).squeeze(1)
-    loss_td = td_loss(q_sa, td_targets(target_net, rewards, next_obs, terminated, cfg.gamma), cfg.td_loss)
+    loss_td = td_loss(q_sa, targets, cfg.td_loss)
     loss = loss_td
     out = {"td_loss": float(loss_td.detach())}
-    if margin_weight > 0:
-        loss_margin = large_margin_loss(q_all, actions, cfg.margin)
+    labelled = np.flatnonzero(batch.expert_actions >= 0)
+    if margin_weight > 0 and labelled.size:
+        idx = torch.from_numpy(labelled).to(device)
+        labels = torch.from_numpy(batch.expert_actions[labelled]).to(device)
+        loss_margin = large_margin_loss(q_all[idx], labels, cfg.margin)
         loss = loss + margin_weight * loss_margin
         out["margin_loss"] = float(loss_margin.detach())
-        out["expert_agreement"] = float((q_all.detach().argmax(1) == actions).float().mean())
+        out["expert_agreement"] = float((q_all.detach()[idx].argmax(1) == labels).float().mean())
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if cfg.grad_clip > 0:
@@ -405,7 +458,7 @@ class GreedyQPolicy:
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         self.q_net.eval()
-        with torch.no_grad():
+        with torch.inference_mode():
             return self.q_net(torch.from_numpy(np.asarray(obs)).to(self.device)).cpu().numpy()
 
     def __call__(self, obs: np.ndarray, env: Any = None) -> np.ndarray:
@@ -496,6 +549,68 @@ def evaluate_baselines(q_net: torch.nn.Module, cfg: Config, device: torch.device
         envs.close()
 
 
+def _row_figures(summary: dict[str, Any]) -> dict[str, Any]:
+    if not summary.get("cases"):
+        return {"cases": 0}
+    return {
+        "cases": summary["cases"], "successes": summary["successes"], "success_rate": summary["success_rate"],
+        "position_error_mm": summary["position_error_mm"]["mean"], "orientation_error_deg": summary["orientation_error_deg"]["mean"],
+        "improvement_per_step": summary["pose_improvement"]["mean"], "ssim": summary["ssim"]["mean"], "steps": summary["steps"]["mean"],
+    }
+
+
+def protocol_evaluation(q_net: torch.nn.Module, cfg: Config, device: torch.device, split: str = "test",
+                        volumes: Sequence[Any] | None = None, max_volumes: int | None = None,
+                        baselines: bool = False) -> dict[str, dict[str, Any]]:
+    """The greedy policy (and with ``baselines`` the random and expert policies) under
+    :func:`eval.evaluate.evaluate`'s protocol: the setting's ``split`` (or ``volumes``),
+    3 seeded starts per volume (the seeds of Table I), test-time termination, errors of the
+    achieved pose. No random generator of the run is touched."""
+    from eval.evaluate import evaluate as run_protocol
+    from eval.policy import ExpertPolicy as ProtocolExpert, QNetworkPolicy, RandomPolicy as ProtocolRandom
+
+    env_kwargs = {"image_shape": tuple(cfg.image_shape), "frame_stack": cfg.frame_stack, "probe": cfg.probe}
+    policies: list[tuple[Any, str, str]] = [(QNetworkPolicy(q_net, label="greedy", device=str(device), threads=None), "checkpoint", "training")]
+    if baselines:
+        policies += [(ProtocolRandom(label="random"), "random", "baseline"), (ProtocolExpert(label="expert"), "expert", "baseline")]
+    result = run_protocol(policies, setting=cfg.setting, robot=cfg.robot, seed=0, volumes=volumes, voxel_mm=cfg.voxel_mm,
+                          max_steps=cfg.max_steps, max_volumes=max_volumes or None, progress=False, env_kwargs=env_kwargs, split=split)
+    return {row.label: _row_figures(row.summary) for row in result.rows}
+
+
+def has_test_split(cfg: Config) -> bool:
+    """Whether the run's data has a test split (the built-in cohort with ProbeNav-v0)."""
+    return cfg.env_id == "SonoMJ/ProbeNav-v0" and not cfg.volumes
+
+
+CURVE_FIELDS = ("global_step", "train_steps", "split", "cases", "successes", "success_rate", "position_error_mm",
+                "orientation_error_deg", "improvement_per_step", "ssim", "steps")
+
+
+def append_curve(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Append learning-curve rows to ``curve.csv`` (header written once)."""
+    import csv
+
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CURVE_FIELDS, extrasaction="ignore")
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def truncate_curve(path: Path, global_step: int) -> None:
+    """Drop rows past ``global_step`` (a resumed run recomputes them)."""
+    import csv
+
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["global_step"]) < global_step]
+    path.unlink()
+    append_curve(path, rows)
+
+
 # ====================================================================== training
 class _StopFlag:
     """SIGINT / SIGTERM ask the loop to checkpoint and stop at the next safe point."""
@@ -559,15 +674,24 @@ def train(cfg: Config) -> dict[str, Any]:
     # -- line 1-3 of Algorithm 1: environments, networks, memory
     envs = make_vector_env(cfg, mode="train")
     num_actions = int(envs.single_action_space.n)
-    q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width).to(device)
+    q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm).to(device)
+    if cfg.channels_last:
+        q_net.channels_last()
     target_net = copy.deepcopy(q_net).eval()
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.pretrain_lr)
     replay = ReplayMemory(cfg.buffer_size, tuple(cfg.image_shape), cfg.frame_stack, cfg.num_envs, seed=cfg.seed)
     act_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([2, cfg.seed])))
+    aug_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, cfg.seed])))
+    augment = None
+    if cfg.augment:
+        from train.augment import Augmentation
+
+        augmentation = Augmentation()
+        augment = lambda x: augmentation(x.cpu(), aug_rng).to(device)  # noqa: E731
     lr_at = paper_lr_schedule(cfg.lr_boundaries, cfg.lr_values)
     policy = GreedyQPolicy(q_net, device)
     c = {"phase": "demos", "demo_steps": 0, "pretrain_steps": 0, "global_step": 0, "train_steps": 0,
-         "pending_updates": 0, "transitions": 0, "episodes": 0}
+         "pending_updates": 0, "transitions": 0, "episodes": 0, "curve_next": 0}
     recent: list[dict[str, Any]] = []  # last finished training episodes (progress bar)
     rollout = Rollout(envs, seed=cfg.seed, purpose=TRAIN_SEEDS, replay=replay)
 
@@ -579,6 +703,8 @@ def train(cfg: Config) -> dict[str, Any]:
         c.update(state["counters"])
         set_rng_state(state["rng"])
         act_rng.bit_generator.state = state["act_rng"]
+        if "aug_rng" in state:
+            aug_rng.bit_generator.state = state["aug_rng"]
         recent = state["recent"]
         replay = saved_replay if saved_replay is not None else replay
         rollout.replay = replay
@@ -600,7 +726,7 @@ def train(cfg: Config) -> dict[str, Any]:
 
     def checkpoint(name: str) -> None:
         state = {"q_net": q_net.state_dict(), "target_net": target_net.state_dict(), "optimizer": optimizer.state_dict(),
-                 "counters": dict(c), "rng": rng_state(), "act_rng": act_rng.bit_generator.state, "recent": recent,
+                 "counters": dict(c), "rng": rng_state(), "act_rng": act_rng.bit_generator.state, "aug_rng": aug_rng.bit_generator.state, "recent": recent,
                  "rollout": rollout.state_dict(), "net_config": q_net.config(), "config": resolved}
         save_checkpoint(run_dir, name, state, replay, keep=cfg.checkpoint_keep)
 
@@ -621,7 +747,8 @@ def train(cfg: Config) -> dict[str, Any]:
             expert = ExpertPolicy()
             bar = _progress(cfg.pretrain_demos, c["demo_steps"], "demonstrations", cfg.progress)
             while c["demo_steps"] < cfg.pretrain_demos and not stop.requested:
-                obs, finished = rollout.step(expert(obs, envs))
+                demo_actions = expert(obs, envs)
+                obs, finished = rollout.step(demo_actions, demo_actions)
                 c["demo_steps"] += cfg.num_envs
                 c["transitions"] += cfg.num_envs
                 log_episodes(finished, "demo", c["demo_steps"])
@@ -636,7 +763,7 @@ def train(cfg: Config) -> dict[str, Any]:
             bar = _progress(cfg.pretrain_updates, c["pretrain_steps"], "pre-training", cfg.progress, unit="update")
             every = max(1, cfg.checkpoint_interval // cfg.train_frequency)
             while c["pretrain_steps"] < cfg.pretrain_updates and not stop.requested:
-                out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, cfg.pretrain_lr, cfg.margin_weight)
+                out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, cfg.pretrain_lr, cfg.margin_weight, augment)
                 c["pretrain_steps"] += 1
                 if c["pretrain_steps"] % cfg.target_update_interval == 0:
                     target_net.load_state_dict(q_net.state_dict())
@@ -653,13 +780,19 @@ def train(cfg: Config) -> dict[str, Any]:
                 replay.keep_last(cfg.demo_init)
                 c["transitions"] = min(c["transitions"], cfg.demo_init)
                 target_net.load_state_dict(q_net.state_dict())
+                obs = rollout.restart()
                 c["phase"] = "rl"
                 checkpoint(f"step_{0:09d}")
                 if cfg.eval_pretrained and cfg.eval_episodes > 0:  # no RNG of the run is touched
                     pre = evaluate(GreedyQPolicy(q_net, device), cfg, cfg.eval_episodes)
+                    if cfg.test_eval and has_test_split(cfg):
+                        pre = {"train_volumes": pre, "test": protocol_evaluation(q_net, cfg, device, "test", max_volumes=cfg.test_eval_volumes)["greedy"]}
+                        print(f"pre-trained greedy policy on the test split: {pre['test']['success_rate']:.0%} success "
+                              f"({pre['test']['successes']}/{pre['test']['cases']})", file=sys.stderr)
                     atomic_write_bytes(run_dir / "eval_pretrained.json", json.dumps(pre, indent=2).encode())
+                    train_pre = pre.get("train_volumes", pre)
                     for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
-                        writers["pretrain"].add_scalar(f"eval_greedy/{key}", pre[key], c["pretrain_steps"])
+                        writers["pretrain"].add_scalar(f"eval_greedy/{key}", train_pre[key], c["pretrain_steps"])
 
         # -- line 4-29: epsilon-greedy interaction, a training step every K interaction steps
         if c["phase"] == "rl" and not stop.requested:
@@ -668,11 +801,33 @@ def train(cfg: Config) -> dict[str, Any]:
             starts = max(cfg.learning_starts, cfg.batch_size)
             t_last, step_last, upd_last = time.perf_counter(), c["global_step"], c["train_steps"]
             out: dict[str, float] = {}
+            curve_path = run_dir / "curve.csv"
+            if ckpt_path is not None:
+                truncate_curve(curve_path, c["curve_next"])
+            curve_data: dict[str, list[Any]] = {}
+            rl_margin = cfg.expert_label_weight if cfg.expert_labels else 0.0
             while not stop.requested:
+                # learning curve: the greedy policy on a subset of the test split and of the training volumes
+                if cfg.curve_interval > 0 and has_test_split(cfg) and c["global_step"] >= c["curve_next"]:
+                    if not curve_data:
+                        from sono_mj.env import default_volumes
+
+                        for split in ("test", "train"):
+                            curve_data[split] = default_volumes(cfg.setting, split, cfg.voxel_mm)[: cfg.curve_volumes]
+                    rows = []
+                    for split, vols in curve_data.items():
+                        fig = protocol_evaluation(q_net, cfg, device, split, volumes=vols)["greedy"]
+                        rows.append({"global_step": c["global_step"], "train_steps": c["train_steps"], "split": split, **fig})
+                        for key in ("success_rate", "position_error_mm", "orientation_error_deg"):
+                            writer.add_scalar(f"curve_{split}/{key}", fig[key], c["global_step"])
+                    append_curve(curve_path, rows)
+                    c["curve_next"] = c["global_step"] + cfg.curve_interval
+                    tqdm_write = getattr(bar, "write", print)
+                    tqdm_write(f"curve at step {c['global_step']}: test {rows[0]['success_rate']:.0%}, train volumes {rows[1]['success_rate']:.0%}")
                 # the training steps owed by the last interaction step (line 21-23), target (24-26)
                 while c["pending_updates"] > 0 and c["train_steps"] < iterations:
                     lr = lr_at(c["train_steps"])
-                    out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, lr)
+                    out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, lr, rl_margin, augment)
                     c["pending_updates"] -= 1
                     c["train_steps"] += 1
                     if c["train_steps"] % cfg.target_update_interval == 0:
@@ -692,7 +847,8 @@ def train(cfg: Config) -> dict[str, Any]:
                 # line 12-20: act, observe, store
                 eps = epsilon_at(c["global_step"], cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps)
                 actions = epsilon_greedy(policy, obs, eps, act_rng, num_actions)
-                obs, finished = rollout.step(actions)
+                labels = np.asarray(envs.call("expert_action"), dtype=np.int64) if cfg.expert_labels else None
+                obs, finished = rollout.step(actions, labels)
                 prev = c["global_step"]
                 c["global_step"] += cfg.num_envs
                 c["transitions"] += cfg.num_envs
@@ -723,6 +879,12 @@ def train(cfg: Config) -> dict[str, Any]:
             t0 = time.perf_counter()
             summary["eval"] = evaluate_baselines(q_net, cfg, device, cfg.eval_episodes)
             summary["eval_seconds"] = time.perf_counter() - t0
+        if cfg.test_eval and has_test_split(cfg):
+            summary["test"] = protocol_evaluation(q_net, cfg, device, "test", max_volumes=cfg.test_eval_volumes, baselines=True)
+            g = summary["test"]["greedy"]
+            append_curve(run_dir / "curve.csv", [{"global_step": c["global_step"], "train_steps": c["train_steps"], "split": "test_final", **g}])
+            for name, res in summary["test"].items():
+                writer.add_scalar(f"test_{name}/success_rate", res["success_rate"], c["global_step"])
             for name, res in summary["eval"].items():
                 for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
                     writer.add_scalar(f"eval_{name}/{key}", res[key], c["global_step"])
@@ -745,6 +907,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = resolve_config(explicit, base)
     summary = train(cfg)
     print(json.dumps(summary.get("eval", summary["counters"]), indent=2))
+    if "test" in summary:
+        print(f"\ntest split ({cfg.setting}-patient, {summary['test']['greedy']['cases']} cases, robot {cfg.robot}), "
+              "eval.evaluate's protocol:")
+        for name, res in summary["test"].items():
+            print(f"  {name:7s} success {res['success_rate']:4.0%} ({res['successes']}/{res['cases']}), "
+                  f"final error {res['position_error_mm']:.1f} mm / {res['orientation_error_deg']:.1f} deg")
     return 130 if summary["stopped_early"] else 0
 
 

@@ -20,7 +20,7 @@ action, reward and ``terminated`` flag of the step that produced it.
 Truncated episodes (step limit) are stored with ``terminated=False``: the TD target
 bootstraps from the final observation, which is what time-limit truncation calls for.
 
-Memory: ``capacity * H * W`` bytes of frames plus 9 bytes per slot; 100k slots at
+Memory: ``capacity * H * W`` bytes of frames plus 11 bytes per slot; 100k slots at
 150 x 150 are 2.25 GB (2.10 GiB).
 """
 
@@ -36,8 +36,11 @@ import numpy as np
 @dataclass
 class Batch:
     """A minibatch: ``obs``/``next_obs`` uint8 ``(B, k, H, W)``, ``actions`` int64 ``(B,)``,
-    ``rewards`` float32 ``(B,)``, ``terminated`` float32 ``(B,)``; ``streams``/``slots``
-    say where each transition lies (for tests and debugging)."""
+    ``rewards`` float32 ``(B,)``, ``terminated`` float32 ``(B,)``; ``expert_actions`` int64
+    ``(B,)``, the expert's action in ``obs`` (-1 where none was recorded); ``discounts``
+    float32 ``(B,)``, the factor of the bootstrap term (``gamma ** m`` for an ``m``-step
+    return, see :meth:`ReplayMemory.sample`); ``streams``/``slots`` say where each
+    transition lies (for tests and debugging)."""
 
     obs: np.ndarray
     actions: np.ndarray
@@ -46,6 +49,8 @@ class Batch:
     terminated: np.ndarray
     streams: np.ndarray
     slots: np.ndarray
+    expert_actions: np.ndarray
+    discounts: np.ndarray
 
 
 class ReplayMemory:
@@ -59,7 +64,7 @@ class ReplayMemory:
         seed: seed of the sampling generator (its state is part of :meth:`state_dict`).
     """
 
-    _ARRAYS = ("frames", "actions", "rewards", "terminated", "has_transition", "back")
+    _ARRAYS = ("frames", "actions", "rewards", "terminated", "has_transition", "back", "expert_actions")
 
     def __init__(
         self,
@@ -79,6 +84,7 @@ class ReplayMemory:
         shape = (self.num_streams, self.slots)
         self.frames = np.zeros(shape + self.frame_shape, dtype=np.uint8)
         self.actions = np.zeros(shape, dtype=np.int16)
+        self.expert_actions = np.full(shape, -1, dtype=np.int16)
         self.rewards = np.zeros(shape, dtype=np.float32)
         self.terminated = np.zeros(shape, dtype=np.bool_)
         self.has_transition = np.zeros(shape, dtype=np.bool_)
@@ -89,11 +95,13 @@ class ReplayMemory:
         self.rng = np.random.Generator(np.random.PCG64(seed))
 
     # ------------------------------------------------------------------ writing
-    def _write(self, stream: int, frame: np.ndarray, back: int, action: int, reward: float, terminated: bool, has_t: bool) -> None:
+    def _write(self, stream: int, frame: np.ndarray, back: int, action: int, reward: float, terminated: bool, has_t: bool,
+               expert_action: int = -1) -> None:
         j = int(self.head[stream])
         self.frames[stream, j] = frame
         self.back[stream, j] = back
         self.actions[stream, j] = action
+        self.expert_actions[stream, j] = expert_action
         self.rewards[stream, j] = reward
         self.terminated[stream, j] = terminated
         self.has_transition[stream, j] = has_t
@@ -111,15 +119,16 @@ class ReplayMemory:
             for i in range(self.frame_stack):
                 self._write(stream, obs[i], i, 0, 0.0, False, False)
 
-    def add(self, stream: int, action: int, reward: float, terminated: bool, next_obs: np.ndarray) -> None:
-        """Store the transition that led from the stream's last observation to ``next_obs``."""
+    def add(self, stream: int, action: int, reward: float, terminated: bool, next_obs: np.ndarray, expert_action: int = -1) -> None:
+        """Store the transition that led from the stream's last observation to ``next_obs``;
+        ``expert_action``: the expert's action in that last observation (-1: unknown)."""
         next_obs = np.asarray(next_obs)
         self._check_obs(next_obs)
         prev = (int(self.head[stream]) - 1) % self.slots
         if not self._started[stream]:
             raise RuntimeError("add() before start_episode()")
         back = min(int(self.back[stream, prev]) + 1, self.frame_stack)
-        self._write(stream, next_obs[-1], back, int(action), float(reward), bool(terminated), True)
+        self._write(stream, next_obs[-1], back, int(action), float(reward), bool(terminated), True, int(expert_action))
 
     def _check_obs(self, obs: np.ndarray) -> None:
         if obs.shape != (self.frame_stack,) + self.frame_shape:
@@ -166,8 +175,17 @@ class ReplayMemory:
         frames = self.frames[stream[:, None], idx]  # (B, k+1, H, W)
         return frames[:, :k], frames[:, 1:]
 
-    def sample(self, batch_size: int) -> Batch:
-        """``batch_size`` transitions drawn uniformly (with replacement) from memory."""
+    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 1.0) -> Batch:
+        """``batch_size`` transitions drawn uniformly (with replacement) from memory.
+
+        With ``n_step = n > 1`` each transition ``(s_t, a_t)`` carries the ``m``-step return
+        ``r_t + gamma r_{t+1} + ... + gamma^{m-1} r_{t+m-1}``, ``next_obs = s_{t+m}``, the
+        ``terminated`` flag of step ``t+m-1`` and ``discounts = gamma^m``, where ``m <= n``
+        stops early at the end of the episode (termination or truncation) or at the newest
+        slot in memory. ``n_step = 1`` is the ordinary one-step transition
+        (``discounts = gamma``)."""
+        if n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {n_step}")
         total = int(self.size.sum())
         if total == 0:
             raise RuntimeError("sample() from an empty replay memory")
@@ -188,15 +206,35 @@ class ReplayMemory:
                 break
         else:
             raise RuntimeError("replay memory holds no sampleable transition")
-        obs, next_obs = self.stacks(streams, slots)
+        rewards = self.rewards[streams, slots].astype(np.float64)
+        terminated = self.terminated[streams, slots].copy()
+        discounts = np.full(batch_size, float(gamma))
+        last = slots.copy()
+        alive = ~terminated
+        pos = self._positions(streams, slots)
+        for i in range(1, n_step):
+            nxt = (slots + i) % self.slots
+            # the next step of the same episode: written after `last` and reached by a step
+            alive &= (pos + i < self.size[streams]) & self.has_transition[streams, nxt]
+            if not alive.any():
+                break
+            rewards[alive] += discounts[alive] * self.rewards[streams[alive], nxt[alive]]
+            discounts[alive] *= gamma
+            last[alive] = nxt[alive]
+            terminated[alive] = self.terminated[streams[alive], nxt[alive]]
+            alive &= ~terminated
+        obs, _ = self.stacks(streams, slots)
+        _, next_obs = self.stacks(streams, last) if n_step > 1 else self.stacks(streams, slots)
         return Batch(
             obs=obs,
             actions=self.actions[streams, slots].astype(np.int64),
-            rewards=self.rewards[streams, slots].astype(np.float32),
+            rewards=rewards.astype(np.float32),
             next_obs=next_obs,
-            terminated=self.terminated[streams, slots].astype(np.float32),
+            terminated=terminated.astype(np.float32),
             streams=streams,
             slots=slots,
+            expert_actions=self.expert_actions[streams, slots].astype(np.int64),
+            discounts=discounts.astype(np.float32),
         )
 
     # ------------------------------------------------------------------ persistence
@@ -241,7 +279,11 @@ class ReplayMemory:
         mem.num_streams = int(meta["num_streams"])
         mem.slots = mem.capacity // mem.num_streams
         for name in cls._ARRAYS:
-            setattr(mem, name, np.load(directory / f"{name}.npy", allow_pickle=False))
+            path = directory / f"{name}.npy"
+            if name == "expert_actions" and not path.exists():  # memories saved before expert labels
+                mem.expert_actions = np.full(mem.actions.shape, -1, dtype=np.int16)
+                continue
+            setattr(mem, name, np.load(path, allow_pickle=False))
         mem.head = np.asarray(meta["head"], dtype=np.int64)
         mem.size = np.asarray(meta["size"], dtype=np.int64)
         mem._started = np.asarray(meta["started"], dtype=np.bool_)

@@ -9,6 +9,13 @@ global average pooling. SonoRL drops the final softmax, so the outputs are Q-val
 With 4 stacked input frames and 10 actions it has 930,964 parameters (~0.93 M). ``width``
 scales every channel count (``width=0.5`` gives 8..64 channels, about a quarter of the
 parameters), used by the reduced presets.
+
+Two options that are off in the published network: ``dueling=True`` gives the last 1x1
+convolution one more output channel, the state value ``V``, and returns
+``Q = V + A - mean_a A`` (Wang et al., 2016); ``head_norm=False`` drops the batch norm on
+the outputs, whose training-mode batch statistics standardise each action's Q-values
+over the minibatch (so the Q-values trained and the Q-values acted on, with running
+statistics, differ).
 """
 
 from __future__ import annotations
@@ -44,11 +51,15 @@ class SonoNet16(nn.Module):
         num_outputs: int = 10,
         width: float = 1.0,
         layers: Sequence[int | str] = SONONET16_LAYERS,
+        dueling: bool = False,
+        head_norm: bool = True,
     ) -> None:
         super().__init__()
         self.in_channels = int(in_channels)
         self.num_outputs = int(num_outputs)
         self.width = float(width)
+        self.dueling = bool(dueling)
+        self.head_norm = bool(head_norm)
         feats: list[nn.Module] = []
         c_in = self.in_channels
         for spec in layers:
@@ -60,26 +71,44 @@ class SonoNet16(nn.Module):
             c_in = c_out
         self.features = nn.Sequential(*feats)
         c_adapt = max(1, c_in // 2)
+        c_out = self.num_outputs + (1 if self.dueling else 0)
         self.adaptation = nn.Sequential(
             nn.Conv2d(c_in, c_adapt, kernel_size=1, bias=False),
             nn.BatchNorm2d(c_adapt),
             nn.ReLU(inplace=True),
-            nn.Conv2d(c_adapt, self.num_outputs, kernel_size=1, bias=False),
-            nn.BatchNorm2d(self.num_outputs),
+            nn.Conv2d(c_adapt, c_out, kernel_size=1, bias=not self.head_norm),
+            nn.BatchNorm2d(c_out) if self.head_norm else nn.Identity(),
         )
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
+    def channels_last(self) -> "SonoNet16":
+        """Keep weights and activations in NHWC order (14-21 % faster updates on x86 CPUs,
+        ``benchmarks/bench_train.py``); the results are the same up to rounding."""
+        self.to(memory_format=torch.channels_last)
+        self._channels_last = True
+        return self
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if getattr(self, "_channels_last", False):
+            x = x.contiguous(memory_format=torch.channels_last)
         if x.dtype == torch.uint8:
             x = x.float().div_(255.0)
-        x = self.adaptation(self.features(x))
-        return x.mean(dim=(2, 3))  # global average pooling -> Q-values (no softmax)
+        x = self.adaptation(self.features(x)).mean(dim=(2, 3))  # global average pooling (no softmax)
+        if not self.dueling:
+            return x
+        value, advantage = x[:, :1], x[:, 1:]
+        return value + advantage - advantage.mean(dim=1, keepdim=True)
 
     def config(self) -> dict:
         """Constructor arguments (stored next to the weights in checkpoints)."""
-        return {"in_channels": self.in_channels, "num_outputs": self.num_outputs, "width": self.width}
+        cfg = {"in_channels": self.in_channels, "num_outputs": self.num_outputs, "width": self.width}
+        if self.dueling:
+            cfg["dueling"] = True
+        if not self.head_norm:
+            cfg["head_norm"] = False
+        return cfg
 
 
 def count_parameters(model: nn.Module) -> int:

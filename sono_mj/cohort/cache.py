@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 
 from sono_mj.cohort import generator
-from sono_mj.cohort.splits import cohort_ids, split_ids
+from sono_mj.cohort.splits import N_SUBJECTS, cohort_ids, split_ids
 from sono_mj.exceptions import ConfigurationError, VolumeError
 from sono_mj.volume import Volume, goal_path, load_volume, save_volume
 
@@ -221,3 +221,30 @@ def load_split(
             folder = build_cohort(seed=seed, voxel_mm=voxel_mm, cache_dir=cache_dir, progress=progress)
             volumes.append(load_volume(path))
     return volumes
+
+
+def load_extra_patients(
+    count: int,
+    seed: int = 0,
+    voxel_mm: float = 0.5,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> list[Volume]:
+    """``count`` fresh virtual patients beyond the cohort's 17 subjects (one scan each of
+    subjects 17, 18, ...), generated on first use into the cohort's cache folder.
+
+    Their subject parameters are drawn from ``(seed, subject)`` like the cohort's, so no
+    extra patient shares a test subject's anatomy; they are training data only.
+    """
+    if int(count) != count or count < 0:
+        raise ConfigurationError(f"extra patients must be a non-negative integer, got {count!r}")
+    folder = cohort_dir(seed, voxel_mm, cache_dir) / "extra"
+    folder.mkdir(parents=True, exist_ok=True)
+    subjects = [N_SUBJECTS + i for i in range(int(count))]
+    todo = [s for s in subjects if not (folder / _file_name(s, 0)).exists()]
+    if todo:
+        from tqdm import tqdm
+
+        for subject in tqdm(todo, desc=f"extra patients ({voxel_mm:g} mm)", unit="vol", disable=not progress):
+            _build_one(folder, subject, 0, seed, voxel_mm)
+    return [load_volume(folder / _file_name(s, 0)) for s in subjects]

@@ -1,0 +1,194 @@
+"""The sample-efficiency options of train.dqn, each against a hand-computed reference:
+n-step returns, Double DQN targets, dueling heads, the output batch norm, expert labels
+on agent transitions, augmentation, fresh virtual patients."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from train.augment import Augmentation
+from train.dqn import Config, Rollout, dqn_update, make_vector_env, td_targets
+from train.replay import ReplayMemory
+from train.sononet import SonoNet16
+from train.toy import ENV_ID
+
+K, H, W = 4, 3, 2
+GAMMA = 0.9
+
+
+def frame(v: int) -> np.ndarray:
+    return np.full((H, W), v, np.uint8)
+
+
+def fill_episode(mem: ReplayMemory, first: int, rewards: list[float], terminated_at_end: bool, expert: list[int] | None = None) -> None:
+    """An episode whose frame values count up from ``first``; step t earns rewards[t]."""
+    obs = np.stack([frame(first)] * K)
+    mem.start_episode(0, obs)
+    for t, r in enumerate(rewards):
+        nxt = np.concatenate([obs[1:], frame(first + t + 1)[None]])
+        mem.add(0, t % 10, r, terminated_at_end and t == len(rewards) - 1, nxt, -1 if expert is None else expert[t])
+        obs = nxt
+
+
+def all_transitions(mem: ReplayMemory, n_step: int) -> dict[int, tuple[float, float, float, int]]:
+    """Sample until every transition was seen: first-frame value of obs -> (return, discount, terminated, newest next frame)."""
+    seen: dict[int, tuple[float, float, float, int]] = {}
+    for _ in range(50):
+        b = mem.sample(64, n_step, GAMMA)
+        for i in range(64):
+            key = int(b.obs[i, -1, 0, 0])
+            seen[key] = (float(b.rewards[i]), float(b.discounts[i]), float(b.terminated[i]), int(b.next_obs[i, -1, 0, 0]))
+    return seen
+
+
+def test_n_step_returns_equal_hand_computed_sums() -> None:
+    mem = ReplayMemory(100, (H, W), K, seed=0)
+    fill_episode(mem, 10, [1.0, 2.0, 3.0, 4.0, 5.0], terminated_at_end=True)     # frames 10..15, ends terminal
+    fill_episode(mem, 40, [0.5, -1.0, 2.0], terminated_at_end=False)             # frames 40..43, truncated
+    got = all_transitions(mem, n_step=3)
+    g = GAMMA
+    # from frame 10 (step 0): r0 + g r1 + g^2 r2, bootstrap from frame 13 with g^3
+    assert got[10] == pytest.approx((1 + g * 2 + g * g * 3, g**3, 0.0, 13))
+    assert got[12] == pytest.approx((3 + g * 4 + g * g * 5, g**3, 1.0, 15))       # reaches the terminal step
+    assert got[13] == pytest.approx((4 + g * 5, g**2, 1.0, 15))                  # cut by termination
+    assert got[14] == pytest.approx((5.0, g, 1.0, 15))
+    assert got[41] == pytest.approx((-1.0 + g * 2.0, g**2, 0.0, 43))             # cut by the episode's end (truncation)
+    one = all_transitions(mem, n_step=1)
+    assert one[10] == pytest.approx((1.0, g, 0.0, 11))
+    assert 15 not in got and 43 not in got                                       # last frames start no transition
+
+
+def test_n_step_stops_at_the_newest_slot() -> None:
+    mem = ReplayMemory(100, (H, W), K, seed=0)
+    obs = np.stack([frame(1)] * K)
+    mem.start_episode(0, obs)
+    for t in range(2):  # an episode still running: two steps so far
+        nxt = np.concatenate([obs[1:], frame(2 + t)[None]])
+        mem.add(0, 0, 1.0, False, nxt)
+        obs = nxt
+    got = all_transitions(mem, n_step=5)
+    assert got[1] == pytest.approx((1 + GAMMA, GAMMA**2, 0.0, 3))
+
+
+class Fixed(nn.Module):
+    """A 'network' returning fixed Q-values per sample (the states are indices)."""
+
+    def __init__(self, q: torch.Tensor) -> None:
+        super().__init__()
+        self.q = q
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.q[x.view(len(x), -1)[:, 0].long()]
+
+
+def test_double_dqn_target_uses_online_argmax_and_target_value() -> None:
+    online = Fixed(torch.tensor([[1.0, 5.0, 0.0], [3.0, 0.0, 2.0]]))
+    target = Fixed(torch.tensor([[7.0, 2.0, 9.0], [1.0, 4.0, 6.0]]))
+    next_obs = torch.tensor([[0], [1]])
+    r, term, disc = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 1.0]), torch.tensor([0.5, 0.5])
+    double = td_targets(target, r, next_obs, term, disc, online)
+    plain = td_targets(target, r, next_obs, term, disc)
+    assert double.tolist() == pytest.approx([1 + 0.5 * 2.0, 1.0])   # online picks action 1, target values it 2
+    assert plain.tolist() == pytest.approx([1 + 0.5 * 9.0, 1.0])    # max of the target
+
+
+def test_dueling_head_is_value_plus_centred_advantage() -> None:
+    torch.manual_seed(0)
+    net = SonoNet16(4, 10, 0.25, dueling=True).eval()
+    x = torch.randint(0, 255, (3, 4, 32, 32), dtype=torch.uint8)
+    raw = net.adaptation(net.features(x.float() / 255)).mean(dim=(2, 3))  # (3, 11): V, A_0..A_9
+    q = net(x)
+    assert q.shape == (3, 10)
+    assert torch.allclose(q.mean(dim=1), raw[:, 0], atol=1e-6)
+    assert torch.allclose(q - q.mean(dim=1, keepdim=True), raw[:, 1:] - raw[:, 1:].mean(dim=1, keepdim=True), atol=1e-6)
+    plain = SonoNet16(4, 10, 0.25)
+    last = lambda m: [p for p in m.adaptation[3].parameters()][0]  # noqa: E731
+    assert last(net).shape[0] == 11 and last(plain).shape[0] == 10
+
+
+def test_without_head_norm_train_mode_q_values_are_not_standardised() -> None:
+    torch.manual_seed(0)
+    x = torch.randint(0, 255, (16, 4, 32, 32), dtype=torch.uint8)
+    with_bn = SonoNet16(4, 10, 0.25).train()(x)
+    assert torch.allclose(with_bn.mean(dim=0), torch.zeros(10), atol=1e-5)  # batch norm: zero batch mean per action
+    net = SonoNet16(4, 10, 0.25, head_norm=False)
+    assert not isinstance(net.adaptation[-1], nn.BatchNorm2d)
+    assert net.config()["head_norm"] is False
+    with torch.no_grad():
+        net.adaptation[3].bias.fill_(3.0)
+    q = net.train()(x)
+    assert torch.allclose(q.mean(dim=0), torch.full((10,), 3.0), atol=2.0) and q.mean() > 1.0
+
+
+def toy_cfg(**overrides) -> Config:
+    base = Config(env_id=ENV_ID, image_shape=(16, 16), width=0.25, max_steps=20, buffer_size=500, batch_size=16,
+                  pretrain_demos=0, pretrain_updates=0, demo_init=0, eval_episodes=0, progress=False, test_eval=False)
+    return replace(base, **overrides)
+
+
+def test_expert_labels_are_stored_with_agent_transitions_and_supervise_the_update() -> None:
+    cfg = toy_cfg()
+    envs = make_vector_env(cfg, "train", 1)
+    replay = ReplayMemory(200, (16, 16), 4, 1, seed=0)
+    rollout = Rollout(envs, seed=0, replay=replay)
+    obs = rollout.reset()
+    rng = np.random.default_rng(0)
+    expected = []
+    for _ in range(40):
+        labels = np.asarray(envs.call("expert_action"), dtype=np.int64)
+        actions = rng.integers(0, 10, size=1)  # the agent acts randomly, the expert labels its states
+        expected.append((int(labels[0]), int(actions[0])))
+        obs, _ = rollout.step(actions, labels)
+    envs.close()
+    stored = [(int(replay.expert_actions[0, j]), int(replay.actions[0, j])) for j in range(replay.slots) if replay.has_transition[0, j]]
+    assert stored == expected
+    assert any(e != a for e, a in expected)  # labels are the expert's, not the agent's actions
+    net, target = SonoNet16(4, 10, 0.25), SonoNet16(4, 10, 0.25).eval()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    with_labels = dqn_update(net, target, opt, replay, cfg, torch.device("cpu"), 1e-3, margin_weight=1.0)
+    assert "margin_loss" in with_labels and with_labels["loss"] > with_labels["td_loss"]
+    replay.expert_actions[:] = -1  # no labels: the large-margin term has nothing to supervise
+    without = dqn_update(net, target, opt, replay, cfg, torch.device("cpu"), 1e-3, margin_weight=1.0)
+    assert "margin_loss" not in without and without["loss"] == pytest.approx(without["td_loss"])
+
+
+def test_augmentation_keeps_shape_dtype_and_anatomy_and_changes_pixels() -> None:
+    rng = np.random.default_rng(0)
+    states = torch.zeros((8, 4, 24, 20), dtype=torch.uint8)
+    states[:, :, 6:18, 5:15] = torch.randint(40, 200, (8, 4, 12, 10), dtype=torch.uint8)
+    out = Augmentation()(states, rng)
+    assert out.shape == states.shape and out.dtype == torch.uint8
+    assert (out != states).float().mean() > 0.2
+    # no shift: zero pixels stay zero and the bright region stays where it was
+    still = Augmentation(shift=0)(states, np.random.default_rng(1))
+    assert torch.all(still[states == 0] == 0)
+    assert torch.all(still[:, :, 6:18, 5:15].float().mean(dim=(2, 3)) > 20)
+    # the frames of one state get the same transform (motion between frames is kept)
+    same = torch.zeros((2, 4, 24, 20), dtype=torch.uint8) + 100
+    aug = Augmentation()(same, np.random.default_rng(2))
+    assert torch.equal(aug[:, 0], aug[:, 3])
+    again = Augmentation()(states, np.random.default_rng(0))
+    assert torch.equal(again, out)  # reproducible from the generator
+    with pytest.raises(ValueError, match="uint8"):
+        Augmentation()(states.float(), rng)
+
+
+def test_extra_patients_are_new_subjects_never_test_anatomy(tmp_path: Path) -> None:
+    from sono_mj.cohort import load_extra_patients
+    from sono_mj.cohort.anatomy import sample_subject
+    from sono_mj.cohort.splits import N_SUBJECTS, split_ids
+
+    extra = load_extra_patients(2, voxel_mm=2.0, cache_dir=tmp_path, progress=False)
+    assert len(extra) == 2 and all(v.goal is not None for v in extra)
+    assert [v.metadata["subject"] for v in extra] == [N_SUBJECTS, N_SUBJECTS + 1]
+    test_subjects = {s for setting in ("intra", "inter") for s, _ in split_ids(setting, "test")}
+    assert not test_subjects & {v.metadata["subject"] for v in extra}
+    assert sample_subject(0, N_SUBJECTS).to_dict() != sample_subject(0, 0).to_dict()
+    again = load_extra_patients(2, voxel_mm=2.0, cache_dir=tmp_path, progress=False)  # cached
+    assert np.array_equal(again[1].data, extra[1].data)

@@ -1,0 +1,256 @@
+"""What the images allow: the supervised bound of an image-only agent, and DAgger.
+
+    python -m train.supervised --setting intra --out runs/supervised-intra
+
+A SonoNet-16 is trained by plain supervised learning (cross-entropy) to predict the
+expert's action from the 4-frame state, on many states of the setting's *training*
+volumes, and tested on states of its *test* volumes. Its accuracy bounds what an agent
+that sees only images can do, and its mistakes say which cue is missing:
+
+* ``accuracy``: the predicted action is the expert's (the argmax of the one-step
+  ``delta d + delta theta``, :meth:`sono_mj.task.NavigationTask.action_scores`);
+* ``near_optimal``: the predicted action scores within ``0.25`` of the expert's (several
+  actions are often almost as good: a move along x' and one along y' at 45 deg);
+* ``improving``: the predicted action reduces the pose error (score > 0);
+* ``opposite``: the predicted action is the expert's reversed (``+y'`` for ``-y'``): the
+  network knows the axis but not the direction, e.g. which way along the spine L3 lies;
+* the same figures per bin of the distance to the goal along the spine (``|dy|``).
+
+States come from episodes that mix the expert with random actions (``--expert-prob``),
+so they cover the poses a learning agent visits. ``--dagger-rounds K`` then runs DAgger
+(Ross et al., 2011): each round the current network drives (with ``--dagger-epsilon``
+random actions), the expert labels the states it visits, they join the data set and the
+network is trained again. Finally the network's greedy policy is run closed-loop with
+:func:`eval.evaluate.evaluate`'s protocol on the test split and on the training volumes.
+Everything is written to ``--out/supervised.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
+from sono_mj.task import NUM_ACTIONS
+from train.sononet import SonoNet16
+
+#: Bins of the distance to the goal along the spine (mm) for the per-bin figures.
+DY_BINS_MM = (0.0, 10.0, 25.0, 50.0, 1e9)
+NEAR_OPTIMAL = 0.25
+
+Behaviour = Callable[[np.ndarray], int]
+
+
+def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, expert_prob: float, seed: int,
+                   progress: bool = True, desc: str = "states") -> dict[str, np.ndarray]:
+    """``num_states`` states of ``env`` with the expert's scores of every action.
+
+    Each step takes the expert's action with probability ``expert_prob``, otherwise
+    ``behaviour(obs)`` (``None``: a uniform random action). Episode ``e`` is reset with
+    the seed ``SeedSequence([3, seed, e])``.
+    """
+    from tqdm.auto import tqdm
+
+    base = env.unwrapped
+    rng = np.random.default_rng(np.random.SeedSequence([4, seed]))
+    h, w = base.observation_space.shape[1:]
+    obs_buf = np.empty((num_states, base.frame_stack, h, w), dtype=np.uint8)
+    scores = np.empty((num_states, NUM_ACTIONS), dtype=np.float32)
+    offsets = np.empty((num_states, 3), dtype=np.float32)
+    episode = 0
+    obs, info = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
+    for n in tqdm(range(num_states), desc=desc, unit="state", disable=not progress, file=sys.stderr):
+        obs_buf[n] = obs
+        scores[n] = base.expert_scores()
+        offsets[n] = (np.asarray(info["probe_pose"])[:3, 3] - np.asarray(info["goal_pose"])[:3, 3]) * 1e3
+        if rng.random() < expert_prob:
+            action = int(np.argmax(scores[n]))
+        elif behaviour is None:
+            action = int(rng.integers(NUM_ACTIONS))
+        else:
+            action = int(behaviour(obs))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            episode += 1
+            obs, info = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
+    return {"obs": obs_buf, "scores": scores, "expert": scores.argmax(axis=1), "offset_mm": offsets}
+
+
+def concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([a[k], b[k]]) for k in a}
+
+
+def predict(net: torch.nn.Module, obs: np.ndarray, batch: int = 256) -> np.ndarray:
+    """Greedy actions of ``net`` (eval mode) for a stack of states."""
+    net.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(obs), batch):
+            out.append(net(torch.from_numpy(obs[i:i + batch])).argmax(1).numpy())
+    return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+
+def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The figures of the module docstring for predictions ``pred`` on ``data``."""
+    scores, expert = data["scores"], data["expert"]
+    chosen = scores[np.arange(len(pred)), pred]
+    best = scores.max(axis=1)
+
+    def figures(mask: np.ndarray) -> dict[str, float]:
+        if not mask.any():
+            return {"states": 0}
+        return {
+            "states": int(mask.sum()),
+            "accuracy": float(np.mean(pred[mask] == expert[mask])),
+            "near_optimal": float(np.mean(chosen[mask] >= best[mask] - NEAR_OPTIMAL)),
+            "improving": float(np.mean(chosen[mask] > 0)),
+            "opposite": float(np.mean(pred[mask] == (expert[mask] ^ 1))),
+        }
+
+    everything = figures(np.ones(len(pred), dtype=bool))
+    dy = np.abs(data["offset_mm"][:, 1])
+    everything["by_dy_mm"] = {
+        f"{lo:g}-{hi:g}" if hi < 1e8 else f">{lo:g}": figures((dy >= lo) & (dy < hi)) for lo, hi in zip(DY_BINS_MM[:-1], DY_BINS_MM[1:])
+    }
+    translation = expert < 4
+    everything["expert_translation"] = figures(translation)
+    everything["expert_rotation"] = figures(~translation)
+    return everything
+
+
+def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: int, lr: float, batch_size: int,
+                     seed: int, progress: bool = True) -> list[float]:
+    """Cross-entropy on the expert's actions; returns the mean loss of each epoch."""
+    from tqdm.auto import tqdm
+
+    rng = np.random.default_rng(np.random.SeedSequence([5, seed]))
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+    n = len(data["expert"])
+    steps = max(1, n // batch_size)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=epochs * steps)
+    labels = torch.from_numpy(data["expert"].astype(np.int64))
+    losses = []
+    for epoch in range(epochs):
+        net.train()
+        order = rng.permutation(n)
+        total = 0.0
+        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress, file=sys.stderr)
+        for b in bar:
+            idx = np.sort(order[b * batch_size:(b + 1) * batch_size])
+            logits = net(torch.from_numpy(data["obs"][idx]).contiguous(memory_format=torch.channels_last))
+            loss = F.cross_entropy(logits, labels[idx])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+            total += float(loss)
+            if b % 50 == 0:
+                bar.set_postfix(loss=f"{total / (b + 1):.3f}")
+        losses.append(total / steps)
+    return losses
+
+
+def greedy_behaviour(net: torch.nn.Module, epsilon: float, seed: int) -> Behaviour:
+    rng = np.random.default_rng(np.random.SeedSequence([6, seed]))
+
+    def act(obs: np.ndarray) -> int:
+        if rng.random() < epsilon:
+            return int(rng.integers(NUM_ACTIONS))
+        net.eval()
+        with torch.inference_mode():
+            return int(net(torch.from_numpy(obs[None])).argmax(1)[0])
+
+    return act
+
+
+def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float, image_shape: tuple[int, int],
+                max_volumes: int | None, progress: bool) -> dict[str, Any]:
+    """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol."""
+    from eval.evaluate import evaluate
+    from eval.policy import QNetworkPolicy
+
+    policy = QNetworkPolicy(net, label="supervised", env_kwargs={"image_shape": tuple(image_shape)}, threads=None)
+    result = evaluate([(policy, "checkpoint", "supervised")], setting=setting, split=split, voxel_mm=voxel_mm,
+                      max_volumes=max_volumes, progress=progress)
+    s = result.rows[0].summary
+    return {"split": split, "cases": s["cases"], "success_rate": s["success_rate"],
+            "position_error_mm": s["position_error_mm"]["mean"], "orientation_error_deg": s["orientation_error_deg"]["mean"]}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m train.supervised", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--setting", default="intra", choices=("intra", "inter"))
+    parser.add_argument("--voxel-mm", type=float, default=1.0)
+    parser.add_argument("--image-shape", type=int, nargs=2, default=(64, 64))
+    parser.add_argument("--width", type=float, default=0.5, help="SonoNet-16 channel multiplier")
+    parser.add_argument("--states", type=int, default=40_000, help="training states (expert/random mixture)")
+    parser.add_argument("--test-states", type=int, default=8_000, help="states of the test volumes")
+    parser.add_argument("--expert-prob", type=float, default=0.5, help="probability of the expert's action while collecting")
+    parser.add_argument("--epochs", type=int, default=6)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--dagger-rounds", type=int, default=0)
+    parser.add_argument("--dagger-states", type=int, default=20_000, help="states added per DAgger round")
+    parser.add_argument("--dagger-epsilon", type=float, default=0.1)
+    parser.add_argument("--dagger-epochs", type=int, default=3)
+    parser.add_argument("--eval-max-volumes", type=int, default=None, help="closed-loop evaluation on the first N volumes only")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--out", default="runs/supervised")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    progress = not args.no_progress
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    shape = tuple(args.image_shape)
+    make = lambda split: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
+                                  image_shape=shape, mode="train")
+    report: dict[str, Any] = {"args": vars(args), "rounds": []}
+    t0 = time.perf_counter()
+    train_env, test_env = make("train"), make("test")
+    data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
+    test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
+    net = SonoNet16(4, NUM_ACTIONS, args.width).to(memory_format=torch.channels_last)
+    for round_ in range(args.dagger_rounds + 1):
+        if round_ > 0:
+            extra = collect_states(train_env, args.dagger_states, greedy_behaviour(net, args.dagger_epsilon, args.seed + round_),
+                                   0.0, args.seed + round_, progress, f"DAgger round {round_}")
+            data = concat(data, extra)
+        losses = train_classifier(net, data, args.epochs if round_ == 0 else args.dagger_epochs, args.lr, args.batch_size,
+                                  args.seed + round_, progress)
+        entry = {
+            "round": round_, "training_states": len(data["expert"]), "losses": losses,
+            "train": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
+            "test": action_metrics(predict(net, test["obs"]), test),
+            "seconds": time.perf_counter() - t0,
+        }
+        report["rounds"].append(entry)
+        print(f"round {round_}: {entry['training_states']} states; accuracy train {entry['train']['accuracy']:.3f} "
+              f"test {entry['test']['accuracy']:.3f}; near-optimal test {entry['test']['near_optimal']:.3f}; "
+              f"opposite test {entry['test']['opposite']:.3f}", file=sys.stderr)
+        (out / "supervised.json").write_text(json.dumps(report, indent=2))
+    torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": list(shape), "frame_stack": 4},
+               out / "q_network.pt")
+    report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress)
+                             for split in ("test", "train")]
+    report["seconds"] = time.perf_counter() - t0
+    (out / "supervised.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps({"rounds": [{k: r[k] for k in ("round", "training_states")} | {"test_accuracy": r["test"]["accuracy"]}
+                                 for r in report["rounds"]], "closed_loop": report["closed_loop"]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
