@@ -237,7 +237,7 @@ def evaluate(
         kwargs.update(policy.env_kwargs)
         key = json.dumps(kwargs, sort_keys=True, default=str)
         if key not in envs:
-            envs[key] = make_env(setting, robot, volumes, voxel_mm, max_steps, split, **kwargs)
+            envs[key] = make_env(setting, robot, volumes, voxel_mm, max_steps, split=split, **kwargs)
         return envs[key]
 
     first = env_for(policies[0][0])
