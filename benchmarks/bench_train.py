@@ -9,7 +9,8 @@
   ``train_update_gflops_150_b32`` the arithmetic per step, ``train_update_gflop_per_s`` the
   rate reached and ``train_fraction_of_matmul_peak`` that rate over a large fp32 matmul's
   (this machine's practical peak);
-* the same at the quick preset's 64 x 64, width 0.5;
+* the same at the quick preset's 64 x 64, width 0.5, with the networks in NCHW and in
+  NHWC (``channels_last``, what ``train.dqn`` uses) interleaved, and their ratio;
 * ``train_interaction_steps_per_s_150``: the RL loop without updates (epsilon-greedy
   action from the network, one ``ProbeNav-v0`` step with ``robot="none"`` on the analytic
   phantom, replay insert); ``train_expert_steps_per_s_150``: demonstration collection;
@@ -55,8 +56,8 @@ def _conv_gflops(net, shape: tuple[int, int], in_ch: int = 4) -> float:
     return total[0] / 1e9
 
 
-def _update_rate(shape: tuple[int, int], width: float, repeats: int, batch: int = 32) -> tuple[float, float]:
-    """(updates/s, GFLOP per update) of the DQN training step."""
+def _update_rate(shape: tuple[int, int], width: float, repeats: int, batch: int = 32, channels_last: bool = False) -> tuple[float, float]:
+    """(updates/s, GFLOP per update) of the DQN training step (``channels_last``: NHWC networks)."""
     import torch
     import torch.nn.functional as F
 
@@ -64,6 +65,8 @@ def _update_rate(shape: tuple[int, int], width: float, repeats: int, batch: int 
 
     torch.manual_seed(0)
     net, target = SonoNet16(4, 10, width), SonoNet16(4, 10, width).eval()
+    if channels_last:
+        net.channels_last(), target.channels_last()
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     obs = torch.randint(0, 256, (batch, 4, *shape), dtype=torch.uint8)
     nxt = torch.randint(0, 256, (batch, 4, *shape), dtype=torch.uint8)
@@ -147,7 +150,12 @@ def run(quick: bool = False) -> dict:
     ups150_1t, _ = _update_rate((150, 150), 1.0, 2 if quick else 5)
     torch.set_num_threads(threads)
     ups150, gflop150 = _update_rate((150, 150), 1.0, 3 if quick else 10)
-    ups64, gflop64 = _update_rate((64, 64), 0.5, 5 if quick else 20)
+    # NCHW and NHWC interleaved, so that both see the same machine load
+    ups64, ups64_cl = [], []
+    for _ in range(2 if quick else 4):
+        ups64.append(_update_rate((64, 64), 0.5, 3 if quick else 5)[0])
+        ups64_cl.append(_update_rate((64, 64), 0.5, 3 if quick else 5, channels_last=True)[0])
+    ups64, ups64_cl = float(np.median(ups64)), float(np.median(ups64_cl))
     peak = _matmul_gflop_per_s()
     rl_sps, demo_sps = _interaction_rates(30 if quick else 200)
     figures: dict = {
@@ -159,6 +167,8 @@ def run(quick: bool = False) -> dict:
         "train_matmul_gflop_per_s": peak,
         "train_fraction_of_matmul_peak": ups150 * gflop150 / peak,
         "train_updates_per_s_64_b32_width05": ups64,
+        "train_updates_per_s_64_b32_width05_channels_last": ups64_cl,
+        "train_channels_last_speedup_64": ups64_cl / ups64,
         "train_interaction_steps_per_s_150": rl_sps,
         "train_expert_steps_per_s_150": demo_sps,
     }

@@ -128,10 +128,14 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
 
 
 def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: int, lr: float, batch_size: int,
-                     seed: int, progress: bool = True) -> list[float]:
-    """Cross-entropy on the expert's actions; returns the mean loss of each epoch."""
+                     seed: int, progress: bool = True, augment: bool = False) -> list[float]:
+    """Cross-entropy on the expert's actions (``augment``: :class:`train.augment.Augmentation`
+    on every batch); returns the mean loss of each epoch."""
     from tqdm.auto import tqdm
 
+    from train.augment import Augmentation
+
+    augmentation = Augmentation() if augment else None
     rng = np.random.default_rng(np.random.SeedSequence([5, seed]))
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     n = len(data["expert"])
@@ -146,7 +150,10 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress, file=sys.stderr)
         for b in bar:
             idx = np.sort(order[b * batch_size:(b + 1) * batch_size])
-            logits = net(torch.from_numpy(data["obs"][idx]).contiguous(memory_format=torch.channels_last))
+            states = torch.from_numpy(data["obs"][idx])
+            if augmentation is not None:
+                states = augmentation(states, rng)
+            logits = net(states.contiguous(memory_format=torch.channels_last))
             loss = F.cross_entropy(logits, labels[idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -198,6 +205,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--epochs", type=int, default=6)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
+    parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
     parser.add_argument("--dagger-rounds", type=int, default=0)
     parser.add_argument("--dagger-states", type=int, default=20_000, help="states added per DAgger round")
     parser.add_argument("--dagger-epsilon", type=float, default=0.1)
@@ -215,11 +224,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     shape = tuple(args.image_shape)
-    make = lambda split: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
-                                  image_shape=shape, mode="train")
+    make = lambda split, extra=0: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
+                                           image_shape=shape, mode="train", extra_patients=extra)
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
-    train_env, test_env = make("train"), make("test")
+    train_env, test_env = make("train", args.extra_patients), make("test")
     data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     net = SonoNet16(4, NUM_ACTIONS, args.width).to(memory_format=torch.channels_last)
@@ -229,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    0.0, args.seed + round_, progress, f"DAgger round {round_}")
             data = concat(data, extra)
         losses = train_classifier(net, data, args.epochs if round_ == 0 else args.dagger_epochs, args.lr, args.batch_size,
-                                  args.seed + round_, progress)
+                                  args.seed + round_, progress, args.augment)
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
             "train": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
