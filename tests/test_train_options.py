@@ -155,7 +155,7 @@ def test_expert_labels_are_stored_with_agent_transitions_and_supervise_the_updat
     assert "margin_loss" in with_labels and with_labels["loss"] > with_labels["td_loss"]
     replay.expert_actions[:] = -1  # no labels: the large-margin term has nothing to supervise
     without = dqn_update(net, target, opt, replay, cfg, torch.device("cpu"), 1e-3, margin_weight=1.0)
-    assert "margin_loss" not in without and without["loss"] == pytest.approx(without["td_loss"])
+    assert "margin_loss" not in without and float(without["loss"]) == pytest.approx(float(without["td_loss"]))
 
 
 def test_augmentation_keeps_shape_dtype_and_anatomy_and_changes_pixels() -> None:
@@ -192,3 +192,37 @@ def test_extra_patients_are_new_subjects_never_test_anatomy(tmp_path: Path) -> N
     assert sample_subject(0, N_SUBJECTS).to_dict() != sample_subject(0, 0).to_dict()
     again = load_extra_patients(2, voxel_mm=2.0, cache_dir=tmp_path, progress=False)  # cached
     assert np.array_equal(again[1].data, extra[1].data)
+
+
+def _toy_replay(n: int = 60) -> ReplayMemory:
+    replay = ReplayMemory(200, (16, 16), 4, 1, seed=0)
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 255, (4, 16, 16), dtype=np.uint8)
+    replay.start_episode(0, obs)
+    for t in range(n):
+        obs = np.concatenate([obs[1:], rng.integers(0, 255, (1, 16, 16), dtype=np.uint8)])
+        replay.add(0, t % 10, float(rng.normal()), False, obs, (t * 3) % 10)
+    return replay
+
+
+def test_bf16_autocast_changes_rounding_not_the_update() -> None:
+    losses = {}
+    for amp in ("off", "bf16"):
+        torch.manual_seed(0)
+        net, target = SonoNet16(4, 10, 0.25), SonoNet16(4, 10, 0.25).eval()
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        out = dqn_update(net, target, opt, _toy_replay(), toy_cfg(amp=amp), torch.device("cpu"), 1e-3, margin_weight=1.0)
+        losses[amp] = float(out["loss"])
+    assert losses["bf16"] == pytest.approx(losses["off"], rel=0.05)
+    assert losses["bf16"] != losses["off"]  # the forward passes did run in bfloat16
+
+
+def test_channels_last_network_computes_the_same_q_values() -> None:
+    torch.manual_seed(0)
+    a = SonoNet16(4, 10, 0.5).eval()
+    b = SonoNet16(4, 10, 0.5)
+    b.load_state_dict(a.state_dict())
+    b.channels_last().eval()
+    x = torch.randint(0, 255, (3, 4, 64, 64), dtype=torch.uint8)
+    assert torch.allclose(a(x), b(x), atol=1e-5)
+    assert b.features[0].weight.is_contiguous(memory_format=torch.channels_last)

@@ -83,6 +83,7 @@ class Config:
     vector: str = _arg("async", "vector env kind when num_envs > 1", choices=("async", "sync"))
     threads: int = _arg(0, "torch CPU threads (0: torch's default)")
     channels_last: bool = _arg(True, "NHWC memory layout for the networks (faster convolutions on CPU)")
+    amp: str = _arg("off", "autocast the forward passes of the updates", choices=("off", "bf16", "fp16"))
     # -- environment
     env_id: str = _arg("SonoMJ/ProbeNav-v0", "gymnasium id of the environment")
     volumes: tuple[str, ...] | None = _arg(None, "volume files instead of the built-in cohort", type=str, nargs="+")
@@ -418,46 +419,69 @@ def large_margin_loss(q_all: torch.Tensor, expert_actions: torch.Tensor, margin:
     return ((q_all + l).max(dim=1).values - q_all.gather(1, expert_actions[:, None]).squeeze(1)).mean()
 
 
+def to_device(array: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A host array on ``device``; for CUDA through pinned memory with a non-blocking copy."""
+    tensor = torch.from_numpy(array)
+    if device.type == "cuda":
+        return tensor.pin_memory().to(device, non_blocking=True)
+    return tensor.to(device)
+
+
+AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+
+
 def dqn_update(q_net: torch.nn.Module, target_net: torch.nn.Module, optimizer: torch.optim.Optimizer, replay: ReplayMemory,
                cfg: Config, device: torch.device, lr: float, margin_weight: float = 0.0,
-               augment: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, float]:
+               augment: Callable[[torch.Tensor], torch.Tensor] | None = None,
+               scaler: "torch.amp.GradScaler | None" = None) -> dict[str, torch.Tensor]:
     """One gradient step on a sampled minibatch: TD loss (``cfg.n_step``-step, Double DQN
     with ``cfg.double``) + ``margin_weight`` x the large-margin term on the transitions
     that carry an expert label (all demonstrations; agent transitions with
-    ``cfg.expert_labels``). ``augment`` transforms the uint8 states before the networks."""
+    ``cfg.expert_labels``). ``augment`` transforms the uint8 states before the networks;
+    with ``cfg.amp`` the forward passes run under autocast (``scaler`` for fp16).
+
+    Returns detached scalar tensors (no host synchronisation here: convert with ``float``
+    only when logging)."""
     batch = replay.sample(cfg.batch_size, cfg.n_step, cfg.gamma)
-    obs = torch.from_numpy(batch.obs).to(device)
-    next_obs = torch.from_numpy(batch.next_obs).to(device)
+    obs, next_obs = to_device(batch.obs, device), to_device(batch.next_obs, device)
     if augment is not None:
         obs, next_obs = augment(obs), augment(next_obs)
-    actions = torch.from_numpy(batch.actions).to(device)
-    rewards = torch.from_numpy(batch.rewards).to(device)
-    terminated = torch.from_numpy(batch.terminated).to(device)
-    discounts = torch.from_numpy(batch.discounts).to(device)
+    actions, rewards = to_device(batch.actions, device), to_device(batch.rewards, device)
+    terminated, discounts = to_device(batch.terminated, device), to_device(batch.discounts, device)
     for group in optimizer.param_groups:
         group["lr"] = lr
-    targets = td_targets(target_net, rewards, next_obs, terminated, discounts, q_net if cfg.double else None)
-    q_net.train()
-    q_all = q_net(obs)
+    amp = cfg.amp != "off"
+    with torch.autocast(device.type, dtype=AMP_DTYPES.get(cfg.amp, torch.bfloat16), enabled=amp):
+        targets = td_targets(target_net, rewards, next_obs, terminated, discounts, q_net if cfg.double else None).float()
+        q_net.train()
+        q_all = q_net(obs).float()
     q_sa = q_all.gather(1, actions[:, None]).squeeze(1)
     loss_td = td_loss(q_sa, targets, cfg.td_loss)
     loss = loss_td
-    out = {"td_loss": float(loss_td.detach())}
+    out = {"td_loss": loss_td.detach()}
     labelled = np.flatnonzero(batch.expert_actions >= 0)
     if margin_weight > 0 and labelled.size:
-        idx = torch.from_numpy(labelled).to(device)
-        labels = torch.from_numpy(batch.expert_actions[labelled]).to(device)
+        idx = to_device(labelled, device)
+        labels = to_device(batch.expert_actions[labelled], device)
         loss_margin = large_margin_loss(q_all[idx], labels, cfg.margin)
         loss = loss + margin_weight * loss_margin
-        out["margin_loss"] = float(loss_margin.detach())
-        out["expert_agreement"] = float((q_all.detach()[idx].argmax(1) == labels).float().mean())
+        out["margin_loss"] = loss_margin.detach()
+        out["expert_agreement"] = (q_all.detach()[idx].argmax(1) == labels).float().mean()
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)
+    else:
+        loss.backward()
     if cfg.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(q_net.parameters(), cfg.grad_clip)
-    optimizer.step()
-    out["loss"] = float(loss.detach())
-    out["q_mean"] = float(q_sa.detach().mean())
+    if scaler is not None:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
+    out["loss"] = loss.detach()
+    out["q_mean"] = q_sa.detach().mean()
     return out
 
 
@@ -691,6 +715,7 @@ def train(cfg: Config) -> dict[str, Any]:
         q_net.channels_last()
     target_net = copy.deepcopy(q_net).eval()
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.pretrain_lr)
+    scaler = torch.amp.GradScaler(device.type) if cfg.amp == "fp16" else None
     replay = ReplayMemory(cfg.buffer_size, tuple(cfg.image_shape), cfg.frame_stack, cfg.num_envs, seed=cfg.seed)
     act_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([2, cfg.seed])))
     aug_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, cfg.seed])))
@@ -775,14 +800,14 @@ def train(cfg: Config) -> dict[str, Any]:
             bar = _progress(cfg.pretrain_updates, c["pretrain_steps"], "pre-training", cfg.progress, unit="update")
             every = max(1, cfg.checkpoint_interval // cfg.train_frequency)
             while c["pretrain_steps"] < cfg.pretrain_updates and not stop.requested:
-                out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, cfg.pretrain_lr, cfg.margin_weight, augment)
+                out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, cfg.pretrain_lr, cfg.margin_weight, augment, scaler)
                 c["pretrain_steps"] += 1
                 if c["pretrain_steps"] % cfg.target_update_interval == 0:
                     target_net.load_state_dict(q_net.state_dict())
                 if c["pretrain_steps"] % cfg.log_interval == 0 or c["pretrain_steps"] == cfg.pretrain_updates:
                     for key, value in out.items():
-                        writers["pretrain"].add_scalar(f"pretrain/{key}", value, c["pretrain_steps"])
-                    bar.set_postfix(loss=f"{out['loss']:.3f}", agree=f"{out.get('expert_agreement', 0):.2f}")
+                        writers["pretrain"].add_scalar(f"pretrain/{key}", float(value), c["pretrain_steps"])
+                    bar.set_postfix(loss=f"{float(out['loss']):.3f}", agree=f"{float(out.get('expert_agreement', 0)):.2f}")
                 if c["pretrain_steps"] % every == 0 and c["pretrain_steps"] < cfg.pretrain_updates:
                     checkpoint(f"pretrain_{c['pretrain_steps']:09d}")
                 bar.update(1)
@@ -814,7 +839,7 @@ def train(cfg: Config) -> dict[str, Any]:
             bar = _progress(total_steps, min(c["global_step"], total_steps), "reinforcement learning", cfg.progress)
             starts = max(cfg.learning_starts, cfg.batch_size)
             t_last, step_last, upd_last = time.perf_counter(), c["global_step"], c["train_steps"]
-            out: dict[str, float] = {}
+            out: dict[str, torch.Tensor] = {}
             curve_path = run_dir / "curve.csv"
             if ckpt_path is not None:
                 truncate_curve(curve_path, c["curve_next"])
@@ -841,7 +866,7 @@ def train(cfg: Config) -> dict[str, Any]:
                 # the training steps owed by the last interaction step (line 21-23), target (24-26)
                 while c["pending_updates"] > 0 and c["train_steps"] < iterations:
                     lr = lr_at(c["train_steps"])
-                    out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, lr, rl_margin, augment)
+                    out = dqn_update(q_net, target_net, optimizer, replay, cfg, device, lr, rl_margin, augment, scaler)
                     c["pending_updates"] -= 1
                     c["train_steps"] += 1
                     if c["train_steps"] % cfg.target_update_interval == 0:
@@ -850,7 +875,7 @@ def train(cfg: Config) -> dict[str, Any]:
                         now = time.perf_counter()
                         dt = max(now - t_last, 1e-9)
                         for key, value in out.items():
-                            writer.add_scalar(f"train/{key}", value, c["global_step"])
+                            writer.add_scalar(f"train/{key}", float(value), c["global_step"])
                         writer.add_scalar("train/lr", lr, c["global_step"])
                         writer.add_scalar("train/epsilon", epsilon_at(c["global_step"], cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps), c["global_step"])
                         writer.add_scalar("perf/steps_per_s", (c["global_step"] - step_last) / dt, c["global_step"])
@@ -875,7 +900,7 @@ def train(cfg: Config) -> dict[str, Any]:
                 bar.update(cfg.num_envs)
                 if finished or c["global_step"] % 50 < cfg.num_envs:
                     succ = np.mean([ep["success"] for ep in recent]) if recent else float("nan")
-                    bar.set_postfix(eps=f"{eps:.2f}", loss=f"{out.get('loss', float('nan')):.3f}", succ=f"{succ:.2f}", upd=c["train_steps"])
+                    bar.set_postfix(eps=f"{eps:.2f}", loss=f"{float(out.get('loss', float('nan'))):.3f}", succ=f"{succ:.2f}", upd=c["train_steps"])
             bar.close()
 
         # final checkpoint (also when stopped by a signal)
