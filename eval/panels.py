@@ -35,6 +35,7 @@ from matplotlib.patches import Rectangle
 
 from sono_mj.imaging import ProbeGeometry, pixel_positions
 from sono_mj.pose import ProbePose
+from sono_mj.task import TaskConfig
 from sono_mj.task import ACTION_NAMES
 
 #: Colours (RGB in [0, 1]).
@@ -333,7 +334,7 @@ class RolloutFigure:
 
     @staticmethod
     def _readout_text(view: StepView) -> str:
-        success = view.position_error_mm < 10.0 and view.orientation_error_deg < 10.0
+        success = TaskConfig().succeeded(view.position_error_mm, view.orientation_error_deg)
         lines = [
             f"step {view.step:<4d} {view.event}",
             f"error     {view.position_error_mm:6.2f} mm  {view.orientation_error_deg:6.2f} deg",

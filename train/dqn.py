@@ -340,7 +340,7 @@ class Rollout:
                     "position_error_mm": pos, "orientation_error_deg": ori,
                     "start_position_error_mm": st["start_position_error_mm"],
                     "start_orientation_error_deg": st["start_orientation_error_deg"],
-                    "success": bool(pos < 10.0 and ori < 10.0),
+                    "success": bool(_info_value(info, "is_success", i, False)),  # the task's own criterion
                     "goal_reached": _info_value(info, "event", i) == "goal",
                     "event": str(_info_value(info, "event", i, "")),
                     "improvement_per_step": st["improvement"] / max(st["length"], 1),
