@@ -56,33 +56,32 @@ def _conv_gflops(net, shape: tuple[int, int], in_ch: int = 4) -> float:
     return total[0] / 1e9
 
 
-def _update_rate(shape: tuple[int, int], width: float, repeats: int, batch: int = 32, channels_last: bool = False) -> tuple[float, float]:
-    """(updates/s, GFLOP per update) of the DQN training step (``channels_last``: NHWC networks)."""
+def _update_rate(shape: tuple[int, int], width: float, repeats: int, batch: int = 32, channels_last: bool = False,
+                 **options) -> tuple[float, float]:
+    """(updates/s, GFLOP per update) of ``train.dqn.dqn_update`` (replay sampling, online
+    forward + backward + Adam step + target forward) on a replay memory of random frames;
+    ``options``: other :class:`train.dqn.Config` fields (e.g. ``double=True``)."""
     import torch
-    import torch.nn.functional as F
 
+    from train.dqn import Config, dqn_update
+    from train.replay import ReplayMemory
     from train.sononet import SonoNet16
 
     torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    replay = ReplayMemory(2_000, shape, 4, 1, seed=0)
+    obs = rng.integers(0, 256, (4, *shape), dtype=np.uint8)
+    replay.start_episode(0, obs)
+    for t in range(1_500):
+        obs = np.concatenate([obs[1:], rng.integers(0, 256, (1, *shape), dtype=np.uint8)])
+        replay.add(0, t % 10, float(rng.normal()), t % 100 == 99, obs, t % 10)
+    cfg = Config(batch_size=batch, **options)
     net, target = SonoNet16(4, 10, width), SonoNet16(4, 10, width).eval()
     if channels_last:
         net.channels_last(), target.channels_last()
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
-    obs = torch.randint(0, 256, (batch, 4, *shape), dtype=torch.uint8)
-    nxt = torch.randint(0, 256, (batch, 4, *shape), dtype=torch.uint8)
-    act = torch.randint(0, 10, (batch,))
-    rew = torch.rand(batch)
-
-    def step() -> None:
-        net.train()
-        q = net(obs).gather(1, act[:, None]).squeeze(1)
-        with torch.no_grad():
-            y = rew + 0.9 * target(nxt).max(1).values
-        loss = F.smooth_l1_loss(q, y)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
+    device = torch.device("cpu")
+    step = lambda: float(dqn_update(net, target, opt, replay, cfg, device, 1e-3, 1.0)["loss"])  # noqa: E731
     step()  # warm-up
     times = []
     for _ in range(repeats):
