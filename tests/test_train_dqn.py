@@ -83,9 +83,11 @@ def test_dqn_learns_toy_task_from_scratch(tmp_path: Path) -> None:
 
 
 def test_pretraining_imitates_the_expert(tmp_path: Path) -> None:
-    cfg = toy_config(tmp_path / "run", pretrain_demos=600, pretrain_updates=300, demo_init=200, iterations=0)
+    # 800 updates: at 300 the policy from the farthest start was optimal on some CPUs and
+    # not on others (a knife's edge); by 800 the expert's action leads by the margin everywhere
+    cfg = toy_config(tmp_path / "run", pretrain_demos=600, pretrain_updates=800, demo_init=200, iterations=0)
     summary = train(cfg)
-    assert summary["counters"]["phase"] == "rl" and summary["counters"]["pretrain_steps"] == 300
+    assert summary["counters"]["phase"] == "rl" and summary["counters"]["pretrain_steps"] == 800
     assert greedy_reaches_goal_optimally(load_q_network(tmp_path / "run")) == []
 
 
