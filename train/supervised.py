@@ -159,7 +159,7 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
             loss.backward()
             optimizer.step()
             schedule.step()
-            total += float(loss)
+            total += float(loss.detach())
             if b % 50 == 0:
                 bar.set_postfix(loss=f"{total / (b + 1):.3f}")
         losses.append(total / steps)
@@ -212,6 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--dagger-epsilon", type=float, default=0.1)
     parser.add_argument("--dagger-epochs", type=int, default=3)
     parser.add_argument("--eval-max-volumes", type=int, default=None, help="closed-loop evaluation on the first N volumes only")
+    parser.add_argument("--init", default=None, help="start from this network (a q_network.pt written by this command)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--out", default="runs/supervised")
@@ -231,13 +232,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     train_env, test_env = make("train", args.extra_patients), make("test")
     data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
-    net = SonoNet16(4, NUM_ACTIONS, args.width).to(memory_format=torch.channels_last)
+    net = SonoNet16(4, NUM_ACTIONS, args.width)
+    if args.init:
+        blob = torch.load(args.init, map_location="cpu", weights_only=True)
+        net = SonoNet16(**blob["net_config"])
+        net.load_state_dict(blob["state_dict"])
+    net.channels_last()
     for round_ in range(args.dagger_rounds + 1):
         if round_ > 0:
             extra = collect_states(train_env, args.dagger_states, greedy_behaviour(net, args.dagger_epsilon, args.seed + round_),
                                    0.0, args.seed + round_, progress, f"DAgger round {round_}")
             data = concat(data, extra)
-        losses = train_classifier(net, data, args.epochs if round_ == 0 else args.dagger_epochs, args.lr, args.batch_size,
+        epochs = args.epochs if round_ == 0 else args.dagger_epochs
+        losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
                                   args.seed + round_, progress, args.augment)
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
