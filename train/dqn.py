@@ -71,7 +71,7 @@ class Config:
     """Every knob of a run; defaults are the paper's values (DESIGN.md parameter table)."""
 
     # -- experiment
-    preset: str = _arg("paper", "paper: the full schedule; quick: <= 30 min on 2 CPU cores; fast: <= 1 h, learns from fewer samples; smoke: < 2 min", choices=("paper", "quick", "fast", "smoke"))
+    preset: str = _arg("paper", "paper: the full schedule; quick: <= 30 min on 2 CPU cores; smoke: < 2 min", choices=("paper", "quick", "smoke"))
     robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
     setting: str = _arg("intra", "cohort split", choices=("intra", "inter"))
     conf: bool = _arg(False, "confidence-aware reward (SonoRL w/ conf)")
@@ -158,18 +158,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         iterations=2_000, target_update_interval=200, eps_decay_steps=10_000,
         lr_boundaries=(700, 1_400, 1_800), lr_values=(1e-3, 5e-4, 2.5e-4, 1e-4),
         checkpoint_interval=5_000, log_interval=20, eval_episodes=24, eval_pretrained=True,
-    ),
-    # <= 1 h on 2 CPU cores: the quick preset's network and images with what learns from
-    # fewer samples (docs/training.md measures each option): expert labels on every agent
-    # state, augmentation and fresh virtual patients against overfitting to the training
-    # scans, Double DQN, 3-step returns and a dueling head.
-    "fast": dict(
-        image_shape=(64, 64), width=0.5,
-        pretrain_demos=20_000, pretrain_updates=2_000, pretrain_lr=1e-3, buffer_size=60_000, demo_init=5_000,
-        iterations=6_000, target_update_interval=500, eps_decay_steps=20_000,
-        lr_boundaries=(3_000, 5_000), lr_values=(1e-3, 5e-4, 2.5e-4),
-        expert_labels=True, augment=True, extra_patients=60, double=True, n_step=3, dueling=True,
-        checkpoint_interval=10_000, log_interval=20, eval_episodes=0, eval_pretrained=True, curve_interval=10_000,
     ),
     # < 2 min on 2 CPU cores: proves the install and the whole pipeline, learns nothing.
     "smoke": dict(
