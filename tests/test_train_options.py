@@ -226,3 +226,37 @@ def test_channels_last_network_computes_the_same_q_values() -> None:
     x = torch.randint(0, 255, (3, 4, 64, 64), dtype=torch.uint8)
     assert torch.allclose(a(x), b(x), atol=1e-5)
     assert b.features[0].weight.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_learning_curve_and_final_test_split_evaluation(tmp_path: Path, monkeypatch) -> None:
+    """curve.csv holds the greedy policy on the test and training volumes at every interval
+    and the final test-split row; summary['test'] has greedy, random and expert on the
+    protocol's cases (here the phantom stands in for both splits)."""
+    import csv
+    import json
+
+    import sono_mj.env as env_module
+    from sono_mj.phantom import phantom_volumes
+    from train.dqn import main
+
+    splits: list[str] = []
+
+    def fake_default_volumes(setting="intra", split="train", voxel_mm=0.5, seed=0, extra_patients=0):
+        splits.append(split)
+        return phantom_volumes(2, voxel_mm=2.0)
+
+    monkeypatch.setattr(env_module, "default_volumes", fake_default_volumes)
+    run = tmp_path / "run"
+    code = main(["--preset", "smoke", "--run-dir", str(run), "--no-progress", "--threads", "1", "--max-steps", "40",
+                 "--pretrain-demos", "60", "--iterations", "20", "--curve-interval", "100", "--curve-volumes", "1",
+                 "--eval-episodes", "0", "--test-eval-volumes", "2"])
+    assert code == 0
+    assert {"train", "test"} <= set(splits)
+    rows = list(csv.DictReader((run / "curve.csv").open()))
+    steps = [(int(r["global_step"]), r["split"]) for r in rows]
+    assert steps == [(0, "test"), (0, "train"), (100, "test"), (100, "train"), (200, "test"), (200, "train"), (200, "test_final")]
+    assert all(int(r["cases"]) == 3 for r in rows[:-1]) and int(rows[-1]["cases"]) == 6
+    summary = json.loads((run / "summary.json").read_text())
+    assert set(summary["test"]) == {"greedy", "random", "expert"}
+    assert summary["test"]["expert"]["cases"] == 6 and summary["test"]["expert"]["success_rate"] > 0.5
+    assert float(rows[-1]["success_rate"]) == summary["test"]["greedy"]["success_rate"]

@@ -906,15 +906,15 @@ def train(cfg: Config) -> dict[str, Any]:
             t0 = time.perf_counter()
             summary["eval"] = evaluate_baselines(q_net, cfg, device, cfg.eval_episodes)
             summary["eval_seconds"] = time.perf_counter() - t0
+            for name, res in summary["eval"].items():
+                for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
+                    writer.add_scalar(f"eval_{name}/{key}", res[key], c["global_step"])
         if cfg.test_eval and has_test_split(cfg):
             summary["test"] = protocol_evaluation(q_net, cfg, device, "test", max_volumes=cfg.test_eval_volumes, baselines=True)
             g = summary["test"]["greedy"]
             append_curve(run_dir / "curve.csv", [{"global_step": c["global_step"], "train_steps": c["train_steps"], "split": "test_final", **g}])
             for name, res in summary["test"].items():
                 writer.add_scalar(f"test_{name}/success_rate", res["success_rate"], c["global_step"])
-            for name, res in summary["eval"].items():
-                for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
-                    writer.add_scalar(f"eval_{name}/{key}", res[key], c["global_step"])
         atomic_write_bytes(run_dir / "summary.json", json.dumps(summary, indent=2).encode())
     for w in writers.values():
         w.close()
