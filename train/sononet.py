@@ -84,8 +84,8 @@ class SonoNet16(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def channels_last(self) -> "SonoNet16":
-        """Keep weights and activations in NHWC order (14-21 % faster updates on x86 CPUs,
-        ``benchmarks/bench_train.py``); the results are the same up to rounding."""
+        """Keep weights and activations in NHWC order (about 1.2x faster updates on this
+        x86 CPU, ``benchmarks/bench_train.py``); the results are the same up to rounding."""
         self.to(memory_format=torch.channels_last)
         self._channels_last = True
         return self
