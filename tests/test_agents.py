@@ -1,0 +1,33 @@
+"""The committed networks under agents/ load as eval.evaluate loads them, with the image
+size they were trained on, and give the greedy action of their own weights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eval.policy import load_checkpoint_policy
+
+AGENTS = sorted(p for p in (Path(__file__).resolve().parents[1] / "agents").iterdir() if (p / "q_network.pt").exists())
+
+
+def test_agents_are_committed() -> None:
+    assert {p.name for p in AGENTS} >= {"quick-intra-iiwa-noconf-s0", "dagger-aug-intra-s0"}
+
+
+@pytest.mark.parametrize("agent", AGENTS, ids=lambda p: p.name)
+def test_agent_loads_with_its_training_image_size(agent: Path) -> None:
+    policy = load_checkpoint_policy(agent, threads=None)
+    assert tuple(policy.env_kwargs["image_shape"]) == (64, 64)
+    obs = np.random.default_rng(0).integers(0, 255, (4, 64, 64), dtype=np.uint8)
+    action = policy.act(obs, None)
+    blob = torch.load(agent / "q_network.pt", map_location="cpu", weights_only=True)
+    from train.sononet import SonoNet16
+
+    net = SonoNet16(**blob["net_config"])
+    net.load_state_dict(blob["state_dict"])
+    with torch.no_grad():
+        assert action == int(net.eval()(torch.from_numpy(obs[None])).argmax())
