@@ -573,7 +573,8 @@ def evaluate_baselines(q_net: torch.nn.Module, cfg: Config, device: torch.device
         envs.close()
 
 
-def _row_figures(summary: dict[str, Any]) -> dict[str, Any]:
+def row_figures(summary: dict[str, Any]) -> dict[str, Any]:
+    """The flat figures of one row of :func:`eval.evaluate.evaluate` (means over the cases)."""
     if not summary.get("cases"):
         return {"cases": 0}
     return {
@@ -599,7 +600,7 @@ def protocol_evaluation(q_net: torch.nn.Module, cfg: Config, device: torch.devic
         policies += [(ProtocolRandom(label="random"), "random", "baseline"), (ProtocolExpert(label="expert"), "expert", "baseline")]
     result = run_protocol(policies, setting=cfg.setting, robot=cfg.robot, seed=0, volumes=volumes, voxel_mm=cfg.voxel_mm,
                           max_steps=cfg.max_steps, max_volumes=max_volumes or None, progress=False, env_kwargs=env_kwargs, split=split)
-    return {row.label: _row_figures(row.summary) for row in result.rows}
+    return {row.label: row_figures(row.summary) for row in result.rows}
 
 
 def has_test_split(cfg: Config) -> bool:

@@ -167,16 +167,12 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
 
 
 def greedy_behaviour(net: torch.nn.Module, epsilon: float, seed: int) -> Behaviour:
+    """The network's greedy action, a uniform random one with probability ``epsilon``."""
+    from train.dqn import GreedyQPolicy
+
     rng = np.random.default_rng(np.random.SeedSequence([6, seed]))
-
-    def act(obs: np.ndarray) -> int:
-        if rng.random() < epsilon:
-            return int(rng.integers(NUM_ACTIONS))
-        net.eval()
-        with torch.inference_mode():
-            return int(net(torch.from_numpy(obs[None])).argmax(1)[0])
-
-    return act
+    greedy = GreedyQPolicy(net, torch.device("cpu"))
+    return lambda obs: int(rng.integers(NUM_ACTIONS)) if rng.random() < epsilon else int(greedy(obs[None])[0])
 
 
 def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float, image_shape: tuple[int, int],
@@ -184,13 +180,12 @@ def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float,
     """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol."""
     from eval.evaluate import evaluate
     from eval.policy import QNetworkPolicy
+    from train.dqn import row_figures
 
     policy = QNetworkPolicy(net, label="supervised", env_kwargs={"image_shape": tuple(image_shape)}, threads=None)
     result = evaluate([(policy, "checkpoint", "supervised")], setting=setting, split=split, voxel_mm=voxel_mm,
                       max_volumes=max_volumes, progress=progress)
-    s = result.rows[0].summary
-    return {"split": split, "cases": s["cases"], "success_rate": s["success_rate"],
-            "position_error_mm": s["position_error_mm"]["mean"], "orientation_error_deg": s["orientation_error_deg"]["mean"]}
+    return {"split": split, **row_figures(result.rows[0].summary)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
