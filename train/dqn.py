@@ -680,6 +680,11 @@ def train(cfg: Config) -> dict[str, Any]:
     """Run (or resume) Algorithm 1; returns the summary also written to ``summary.json``."""
     from torch.utils.tensorboard import SummaryWriter
 
+    for name in ("n_step", "curve_volumes", "batch_size", "train_frequency"):
+        if getattr(cfg, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.extra_patients < 0 or cfg.curve_interval < 0:
+        raise SystemExit(f"--extra-patients and --curve-interval must be >= 0, got {cfg.extra_patients}, {cfg.curve_interval}")
     run_dir = Path(cfg.run_dir or cfg.default_run_dir())
     iterations = cfg.resolved_iterations()
     ckpt_path = latest_checkpoint(run_dir) if cfg.resume else None
