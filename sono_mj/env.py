@@ -28,21 +28,23 @@ ENV_ID = "SonoMJ/ProbeNav-v0"
 
 
 def default_volumes(setting: str = "intra", split: str = "train", voxel_mm: float = 0.5, seed: int = 0,
-                    extra_patients: int = 0) -> list[Volume]:
+                    extra_patients: int = 0, extra_scans: int = 0) -> list[Volume]:
     """The built-in data: the synthetic cohort's split, or the analytic phantom when the
-    cohort module is not available; ``extra_patients`` fresh generated patients join a
-    training split."""
+    cohort module is not available; ``extra_patients`` fresh generated patients and
+    ``extra_scans`` further scans of each training subject join a training split."""
     try:
-        from sono_mj.cohort import load_extra_patients, load_split
+        from sono_mj.cohort import load_extra_patients, load_extra_scans, load_split
     except ImportError:
         from sono_mj.phantom import phantom_volumes
 
         return phantom_volumes(2)
     volumes = load_split(setting=setting, part=split, seed=seed, voxel_mm=voxel_mm)
+    if (extra_patients or extra_scans) and split != "train":
+        raise ConfigurationError(f"extra patients and extra scans are training data; split is {split!r}")
     if extra_patients:
-        if split != "train":
-            raise ConfigurationError(f"extra patients are training data; split is {split!r}")
         volumes += load_extra_patients(extra_patients, seed=seed, voxel_mm=voxel_mm)
+    if extra_scans:
+        volumes += load_extra_scans(setting, extra_scans, seed=seed, voxel_mm=voxel_mm)
     return volumes
 
 
@@ -53,6 +55,9 @@ class ProbeNavEnv(gym.Env):
         volumes: the virtual patients: :class:`~sono_mj.volume.Volume` objects or file
             paths (each needs a goal). ``None``: the built-in synthetic cohort split
             ``setting``/``split`` at ``voxel_mm``.
+        extra_patients, extra_scans: training data beside the split (``split="train"``
+            only): fresh generated patients, and further scans of each training subject
+            (:func:`sono_mj.cohort.load_extra_scans`).
         robot: ``"none"`` (pose realised exactly, the paper's simulator), ``"iiwa"``
             (KUKA iiwa 7 with mink IK and MuJoCo contact) or ``"iiwa-kinematic"``.
         robot_options: keyword arguments of the backend.
@@ -78,6 +83,7 @@ class ProbeNavEnv(gym.Env):
         voxel_mm: float = 0.5,
         cohort_seed: int = 0,
         extra_patients: int = 0,
+        extra_scans: int = 0,
         robot: str = "none",
         robot_options: dict[str, Any] | None = None,
         confidence: bool = False,
@@ -100,7 +106,7 @@ class ProbeNavEnv(gym.Env):
         self.probe = make_probe(probe, shape=tuple(image_shape), **(probe_options or {}))
         self.frame_stack = int(frame_stack)
 
-        self._sources = list(volumes) if volumes is not None else default_volumes(setting, split, voxel_mm, cohort_seed, extra_patients)
+        self._sources = list(volumes) if volumes is not None else default_volumes(setting, split, voxel_mm, cohort_seed, extra_patients, extra_scans)
         if not self._sources:
             raise ConfigurationError("the environment needs at least one volume")
         self._volumes: dict[int, Volume] = {}

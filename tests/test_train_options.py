@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from sono_mj.exceptions import ConfigurationError
 import torch
 from torch import nn
 
@@ -194,6 +196,31 @@ def test_extra_patients_are_new_subjects_never_test_anatomy(tmp_path: Path) -> N
     assert np.array_equal(again[1].data, extra[1].data)
 
 
+def test_extra_scans_are_new_scans_of_training_subjects_never_a_test_volume(tmp_path: Path) -> None:
+    from sono_mj.cohort import extra_scan_ids, generate_volume, load_extra_scans
+    from sono_mj.cohort.splits import MAX_SCANS, cohort_ids, split_ids
+
+    for setting in ("intra", "inter"):
+        ids = extra_scan_ids(setting, 2)
+        train_subjects = {s for s, _ in split_ids(setting, "train")}
+        assert {s for s, _ in ids} == train_subjects and len(ids) == 2 * len(train_subjects)
+        assert not set(ids) & set(cohort_ids())  # no cohort volume, hence no test volume
+        assert {k for _, k in ids} == {MAX_SCANS, MAX_SCANS + 1}
+    # inter-patient: the test subjects' anatomy gets no further scan
+    assert not {s for s, _ in extra_scan_ids("inter", 1)} & {s for s, _ in split_ids("inter", "test")}
+    with pytest.raises(ConfigurationError, match="extra scans"):
+        extra_scan_ids("intra", -1)
+
+    subject = extra_scan_ids("intra", 1)[0][0]
+    (extra,) = [v for v in load_extra_scans("intra", 1, voxel_mm=2.0, cache_dir=tmp_path, progress=False)
+                if v.metadata["subject"] == subject][:1]
+    assert extra.metadata["scan"] == MAX_SCANS and extra.goal is not None
+    cohort_scan = generate_volume(subject, 0, voxel_mm=2.0)
+    # same anatomy under another set-up: the images differ
+    assert extra.metadata["subject_params"] == cohort_scan.metadata["subject_params"]
+    assert extra.data.shape != cohort_scan.data.shape or not np.array_equal(extra.data, cohort_scan.data)
+
+
 def _toy_replay(n: int = 60) -> ReplayMemory:
     replay = ReplayMemory(200, (16, 16), 4, 1, seed=0)
     rng = np.random.default_rng(0)
@@ -241,7 +268,7 @@ def test_learning_curve_and_final_test_split_evaluation(tmp_path: Path, monkeypa
 
     splits: list[str] = []
 
-    def fake_default_volumes(setting="intra", split="train", voxel_mm=0.5, seed=0, extra_patients=0):
+    def fake_default_volumes(setting="intra", split="train", voxel_mm=0.5, seed=0, extra_patients=0, extra_scans=0):
         splits.append(split)
         return phantom_volumes(2, voxel_mm=2.0)
 

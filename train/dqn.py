@@ -125,6 +125,7 @@ class Config:
     expert_label_weight: float = _arg(1.0, "weight of the large-margin term on expert labels during RL")
     augment: bool = _arg(False, "augment sampled states: gain, contrast, speckle re-draw, small shifts (train/augment.py)")
     extra_patients: int = _arg(0, "fresh virtual patients from the cohort generator beside the training volumes (never a test subject)")
+    extra_scans: int = _arg(0, "further scans of each training subject beside the training volumes (never a test volume)")
     # -- learning curves on the test split (never used to pick a checkpoint)
     curve_interval: int = _arg(0, "interaction steps between learning-curve evaluations (0: none)")
     curve_volumes: int = _arg(4, "volumes per learning-curve point (x 3 seeded starts), test split and training volumes")
@@ -211,8 +212,10 @@ def env_kwargs(cfg: Config, mode: str, num_envs: int = 1) -> dict[str, Any]:
         voxel_mm=cfg.voxel_mm, robot=cfg.robot, confidence=cfg.conf, mode=mode, probe=cfg.probe,
         image_shape=tuple(cfg.image_shape), frame_stack=cfg.frame_stack, max_steps=cfg.max_steps,
     )
-    if cfg.extra_patients and not cfg.volumes:
-        kwargs["extra_patients"] = cfg.extra_patients
+    if not cfg.volumes:
+        for name in ("extra_patients", "extra_scans"):
+            if getattr(cfg, name):
+                kwargs[name] = getattr(cfg, name)
     if num_envs > 1 and cfg.vector != "sync" and cfg.conf:
         # One process per environment already uses the cores: one thread per confidence map.
         kwargs["confidence_options"] = {"parallel": False}
@@ -683,8 +686,9 @@ def train(cfg: Config) -> dict[str, Any]:
     for name in ("n_step", "curve_volumes", "batch_size", "train_frequency"):
         if getattr(cfg, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    if cfg.extra_patients < 0 or cfg.curve_interval < 0:
-        raise SystemExit(f"--extra-patients and --curve-interval must be >= 0, got {cfg.extra_patients}, {cfg.curve_interval}")
+    for name in ("extra_patients", "extra_scans", "curve_interval"):
+        if getattr(cfg, name) < 0:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
     run_dir = Path(cfg.run_dir or cfg.default_run_dir())
     iterations = cfg.resolved_iterations()
     ckpt_path = latest_checkpoint(run_dir) if cfg.resume else None

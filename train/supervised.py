@@ -202,6 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
+    parser.add_argument("--extra-scans", type=int, default=0, help="further scans of each training subject (never a test volume)")
     parser.add_argument("--dagger-rounds", type=int, default=0)
     parser.add_argument("--dagger-states", type=int, default=20_000, help="states added per DAgger round")
     parser.add_argument("--dagger-epsilon", type=float, default=0.1)
@@ -220,11 +221,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     shape = tuple(args.image_shape)
-    make = lambda split, extra=0: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
-                                           image_shape=shape, mode="train", extra_patients=extra)
+    make = lambda split, extra={}: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
+                                            image_shape=shape, mode="train", **extra)
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
-    train_env, test_env = make("train", args.extra_patients), make("test")
+    train_env, test_env = make("train", {"extra_patients": args.extra_patients, "extra_scans": args.extra_scans}), make("test")
     data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     net = SonoNet16(4, NUM_ACTIONS, args.width)

@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 
 from sono_mj.cohort import generator
-from sono_mj.cohort.splits import N_SUBJECTS, cohort_ids, split_ids
+from sono_mj.cohort.splits import MAX_SCANS, N_SUBJECTS, cohort_ids, split_ids
 from sono_mj.exceptions import ConfigurationError, VolumeError
 from sono_mj.volume import Volume, goal_path, load_volume, save_volume
 
@@ -223,6 +223,25 @@ def load_split(
     return volumes
 
 
+def _load_extra(ids: list[tuple[int, int]], seed: int, voxel_mm: float, cache_dir: str | os.PathLike | None,
+                progress: bool, desc: str) -> list[Volume]:
+    """Volumes ``(subject, scan)`` outside the cohort, generated on first use into ``extra/``."""
+    folder = cohort_dir(seed, voxel_mm, cache_dir) / "extra"
+    folder.mkdir(parents=True, exist_ok=True)
+    todo = [(s, k) for s, k in ids if not (folder / _file_name(s, k)).exists()]
+    if todo:
+        from tqdm import tqdm
+
+        for subject, scan in tqdm(todo, desc=f"{desc} ({voxel_mm:g} mm)", unit="vol", disable=not progress):
+            _build_one(folder, subject, scan, seed, voxel_mm)
+    return [load_volume(folder / _file_name(s, k)) for s, k in ids]
+
+
+def _check_count(what: str, count: int) -> None:
+    if int(count) != count or count < 0:
+        raise ConfigurationError(f"{what} must be a non-negative integer, got {count!r}")
+
+
 def load_extra_patients(
     count: int,
     seed: int = 0,
@@ -236,15 +255,31 @@ def load_extra_patients(
     Their subject parameters are drawn from ``(seed, subject)`` like the cohort's, so no
     extra patient shares a test subject's anatomy; they are training data only.
     """
-    if int(count) != count or count < 0:
-        raise ConfigurationError(f"extra patients must be a non-negative integer, got {count!r}")
-    folder = cohort_dir(seed, voxel_mm, cache_dir) / "extra"
-    folder.mkdir(parents=True, exist_ok=True)
-    subjects = [N_SUBJECTS + i for i in range(int(count))]
-    todo = [s for s in subjects if not (folder / _file_name(s, 0)).exists()]
-    if todo:
-        from tqdm import tqdm
+    _check_count("extra patients", count)
+    ids = [(N_SUBJECTS + i, 0) for i in range(int(count))]
+    return _load_extra(ids, seed, voxel_mm, cache_dir, progress, "extra patients")
 
-        for subject in tqdm(todo, desc=f"extra patients ({voxel_mm:g} mm)", unit="vol", disable=not progress):
-            _build_one(folder, subject, 0, seed, voxel_mm)
-    return [load_volume(folder / _file_name(s, 0)) for s in subjects]
+
+def extra_scan_ids(setting: str, per_subject: int, seed: int = 0) -> list[tuple[int, int]]:
+    """``(subject, scan)`` of ``per_subject`` further scans of every subject of ``setting``'s
+    training part: scan numbers from :data:`~sono_mj.cohort.splits.MAX_SCANS` on, which no
+    cohort volume uses, so none of them is a test volume. In the inter-patient setting the
+    test subjects get none (their anatomy stays unseen); in the intra-patient setting every
+    subject has training scans, as in the paper, and gets new ones."""
+    _check_count("extra scans per subject", per_subject)
+    subjects = sorted({s for s, _ in split_ids(setting, "train", seed)})
+    return [(s, MAX_SCANS + k) for s in subjects for k in range(int(per_subject))]
+
+
+def load_extra_scans(
+    setting: str,
+    per_subject: int,
+    seed: int = 0,
+    voxel_mm: float = 0.5,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> list[Volume]:
+    """Further scans of the training subjects (:func:`extra_scan_ids`): the same anatomy
+    under another set-up (volume extent, patient shift and yaw, gain, dynamic range, shadows,
+    speckle), generated on first use into the cohort's cache folder. Training data only."""
+    return _load_extra(extra_scan_ids(setting, per_subject, seed), seed, voxel_mm, cache_dir, progress, "extra scans")

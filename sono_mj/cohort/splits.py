@@ -20,6 +20,8 @@ from sono_mj.exceptions import ConfigurationError
 N_SUBJECTS = 17
 N_VOLUMES = 41
 N_TEST = 8
+#: Most scans of one subject in the cohort; further scans (extra training data) start here.
+MAX_SCANS = 3
 SETTINGS = ("intra", "inter")
 PARTS = ("train", "test", "all")
 
@@ -33,7 +35,7 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 def scans_per_subject(seed: int = 0) -> list[int]:
     """Number of scans of each subject 0..16 (seven 3s, ten 2s: 41 volumes)."""
-    counts = np.array([3] * 7 + [2] * 10)
+    counts = np.array([MAX_SCANS] * 7 + [2] * 10)
     return _rng(seed, 0).permutation(counts).tolist()
 
 
