@@ -10,7 +10,7 @@ import pytest
 from sono_mj.phantom import make_phantom
 from sono_mj.volume import Volume
 
-PLUS_PATH = Path(__file__).resolve().parents[2] / "shared" / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
+PLUS_PATH = Path(__file__).resolve().parents[1] / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
 
 
 @pytest.fixture(scope="session")

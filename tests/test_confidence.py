@@ -15,8 +15,7 @@ monai_ucm = pytest.importorskip("monai.data.ultrasound_confidence_map")
 
 TOL = 1e-4
 PLUS = (
-    Path(__file__).resolve().parents[2]
-    / "shared"
+    Path(__file__).resolve().parents[1]
     / "data"
     / "plus_spine_phantom"
     / "SpinePhantomFreehandReconstructed.mha"

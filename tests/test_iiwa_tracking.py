@@ -28,7 +28,7 @@ from sono_mj.robot.kinematics import JOINT_LIMITS, JOINT_TORQUES, forward_kinema
 from sono_mj.task import apply_action
 from tests.test_iiwa_kinematics import curved_back
 
-PLUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
+PLUS = Path(__file__).resolve().parents[1] / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
 TOOL = np.eye(4)  # flange -> probe face: turned 90 deg about z (the mount), 0.160 m along z
 TOOL[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
 TOOL[2, 3] = 0.160
