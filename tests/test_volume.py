@@ -133,3 +133,27 @@ def test_goal_outside_volume(tmp_path):
     goal_path(path).write_text(json.dumps({"goal": {"position_m": [0, 0, 0]}}))
     with pytest.raises(GoalError, match="quaternion_wxyz"):
         load_volume(path)
+
+
+@pytest.mark.parametrize("angle_deg", [20.0, 1.0])
+def test_oblique_direction_matrix_is_refused(tmp_path, angle_deg):
+    """A file whose axes are rotated off the world axes (here about z) is refused with an
+    error naming the file; a signed permutation of the axes (axis aligned) loads."""
+    data = np.arange(1, 6 * 5 * 4 + 1, dtype=np.uint8).reshape(4, 5, 6)  # SimpleITK order (z, y, x)
+    a = np.deg2rad(angle_deg)
+    rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    image = sitk.GetImageFromArray(data)
+    image.SetSpacing((1.0, 1.0, 1.0))
+    image.SetDirection(tuple(rz.ravel()))
+    sitk.WriteImage(image, str(tmp_path / "oblique.mha"))
+    with pytest.raises(VolumeError, match=r"oblique\.mha.*oblique"):
+        load_volume(tmp_path / "oblique.mha")
+    with pytest.raises(VolumeError, match="oblique"):
+        canonicalize(data, np.ones(3), np.zeros(3), rz)
+    # the same file with its x and y axes swapped and y reversed: axis aligned, accepted
+    swap = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    image.SetDirection(tuple(swap.ravel()))
+    sitk.WriteImage(image, str(tmp_path / "aligned.mha"))
+    vol = load_volume(tmp_path / "aligned.mha")
+    # file axis x (6 voxels) runs along world y, file axis y (5 voxels) along world -x
+    assert vol.data.shape == (5, 6, 4)
