@@ -1,6 +1,6 @@
 """One synthetic scan: subject anatomy + scan set-up -> a :class:`sono_mj.Volume` with its goal.
 
-World frame of a scan (DESIGN): x lateral (+x = the patient's right), y along the spine
+World frame of a scan (docs/cohort.md): x lateral (+x = the patient's right), y along the spine
 (+y cranial), z up out of the back. The patient lies prone on the bed (z = 0 is about the
 bed), shifted by a few mm and turned by a few degrees about z; the volume is the box a
 robotic sweep covered, centred near L3 with a random offset, its top just above the
@@ -98,7 +98,33 @@ def sample_scan(seed: int, subject: int, scan: int) -> ScanParams:
 
 
 @dataclass
-class Scan:
+class PatientPlacement:
+    """How the patient lies on the bed in a scan: shifted by ``params.shift`` and turned by
+    ``params.yaw`` about z, so ``world = Rz(yaw) @ patient + (shift, 0)``; ``skin`` is
+    the skin surface in the patient frame. The one definition of these maps (the scan
+    set-up in :func:`make_scan` and :class:`Scan` use it)."""
+
+    params: ScanParams
+    skin: anatomy.Skin
+
+    def world_from_patient(self, p: np.ndarray) -> np.ndarray:
+        shift3 = np.array([self.params.shift[0], self.params.shift[1], 0.0])
+        return anatomy.rigid(anatomy._rz(self.params.yaw), shift3, p)
+
+    def patient_from_world_xy(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse of the placement in the xy plane: ``Rz(-yaw) @ ((x, y) - shift)``."""
+        c, s = np.cos(self.params.yaw), np.sin(self.params.yaw)
+        dx, dy = x - self.params.shift[0], y - self.params.shift[1]
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def skin_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Exact world skin height at world (x, y)."""
+        u, v = self.patient_from_world_xy(np.asarray(x, float), np.asarray(y, float))
+        return self.skin.height(u, v)
+
+
+@dataclass
+class Scan(PatientPlacement):
     """A scan before rendering: grid, anatomy maps, goal. ``skin_z`` is the exact skin."""
 
     subject: SubjectParams
@@ -115,21 +141,6 @@ class Scan:
     goal_target: np.ndarray  # world point on the lamina the goal's central beam hits
     level: str
     side: str
-
-    # -- frames --------------------------------------------------------------------------
-    def world_from_patient(self, p: np.ndarray) -> np.ndarray:
-        shift3 = np.array([self.params.shift[0], self.params.shift[1], 0.0])
-        return anatomy.rigid(anatomy._rz(self.params.yaw), shift3, p)
-
-    def patient_from_world_xy(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c, s = np.cos(self.params.yaw), np.sin(self.params.yaw)
-        dx, dy = x - self.params.shift[0], y - self.params.shift[1]
-        return c * dx + s * dy, -s * dx + c * dy
-
-    def skin_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Exact world skin height at world (x, y)."""
-        u, v = self.patient_from_world_xy(np.asarray(x, float), np.asarray(y, float))
-        return self.skin.height(u, v)
 
 
 def _check_args(subject: int, scan: int, voxel_mm: float) -> None:
@@ -224,21 +235,8 @@ def make_scan(
     spine = anatomy.build_spine(sub)
     skin = anatomy.build_skin(sub, spine)
 
-    rz = anatomy._rz(prm.yaw)
-
-    shift3 = np.array([prm.shift[0], prm.shift[1], 0.0])
-
-    def world_from_patient(p: np.ndarray) -> np.ndarray:
-        return anatomy.rigid(rz, shift3, p)
-
-    def patient_xy(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c, s = np.cos(prm.yaw), np.sin(prm.yaw)
-        dx, dy = x - prm.shift[0], y - prm.shift[1]
-        return c * dx + s * dy, -s * dx + c * dy
-
-    def skin_height(x: float | np.ndarray, y: float | np.ndarray) -> np.ndarray:
-        u, v = patient_xy(np.asarray(x, float), np.asarray(y, float))
-        return skin.height(u, v)
+    placement = PatientPlacement(prm, skin)
+    world_from_patient = placement.world_from_patient
 
     # grid
     n = np.maximum(8, np.rint(prm.size / voxel).astype(int) + 1)
@@ -249,7 +247,7 @@ def make_scan(
     xs = x0 + voxel * np.arange(nx)
     ys = y0 + voxel * np.arange(ny)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
-    U, V = patient_xy(X, Y)
+    U, V = placement.patient_from_world_xy(X, Y)
     skin_z = skin.height(U, V)
     top = float(skin_z.max()) + 1.5 * MM
     z0 = top - (nz - 1) * voxel
@@ -334,7 +332,7 @@ def make_scan(
     gain = prm.gain_db - 0.4 * np.maximum(slope - 15.0, 0.0)
     edge = ndimage.distance_transform_edt(footprint) * voxel
     gain -= 14.0 * np.clip(1.0 - edge / (6.0 * MM), 0.0, 1.0) ** 2
-    goal, target = psl_goal(spine, skin_height, world_from_patient, level=level, side=side)
+    goal, target = psl_goal(spine, placement.skin_height, world_from_patient, level=level, side=side)
     for fx, fy, rad, loss in prm.patches:
         px, py = xs[0] + fx * (xs[-1] - xs[0]), ys[0] + fy * (ys[-1] - ys[0])
         if np.hypot(px - goal.position[0], py - goal.position[1]) < 3.0 * rad + 0.02:
