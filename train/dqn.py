@@ -68,7 +68,7 @@ def _arg(default: Any, help: str, **extra: Any) -> Any:
 
 @dataclass
 class Config:
-    """Every knob of a run; defaults are the paper's values (DESIGN.md parameter table)."""
+    """Every knob of a run; defaults are the paper's values (Sec. III-C, IV-B)."""
 
     # -- experiment
     preset: str = _arg("paper", "paper: the full schedule; quick: <= 30 min on 2 CPU cores; smoke: < 2 min", choices=("paper", "quick", "smoke"))
