@@ -13,7 +13,7 @@
     tip     contact element: sphere r 0.002 whose lowest point is the face centre.
 
   Frame: the body frame is the mount frame (= the flange frame {7}); the beam runs
-  along +z. The site "probe_face" at (0, 0, 0.160) is the probe frame P of DESIGN.md:
+  along +z. The site "probe_face" at (0, 0, 0.160) is the probe frame P (sono_mj/pose.py):
   origin at the centre of the probe face, z_P along the beam into the patient, y_P
   along the transducer array, x_P normal to the image plane.
 

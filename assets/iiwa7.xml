@@ -1,5 +1,5 @@
 <!--
-  KUKA LBR iiwa 7 R800, written from its published kinematics (see shared/DESIGN.md).
+  KUKA LBR iiwa 7 R800, written from its published kinematics (docs/robot.md lists them).
 
   Kinematics: standard Denavit-Hartenberg chain, all a_i = 0,
       d     = [0.340, 0, 0.400, 0, 0.400, 0, 0.126] m

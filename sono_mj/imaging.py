@@ -1,6 +1,6 @@
 """Probe imaging: sampling a 2-D ultrasound image from a volume at a probe pose.
 
-The image plane is the probe's ``y_P z_P`` plane (DESIGN.md). Image rows run along
+The image plane is the probe's ``y_P z_P`` plane (the paper, Sec. III-A; :mod:`sono_mj.pose`). Image rows run along
 depth (+z_P, row 0 at the probe face), columns along the array (+y_P).
 
 Two geometries:

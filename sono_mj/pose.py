@@ -1,6 +1,6 @@
 """Probe poses: rigid transforms of the probe frame P in the world frame W.
 
-Conventions (DESIGN.md):
+Conventions (the paper's Sec. III-A where it fixes them, ours otherwise):
 
 * units are metres and radians;
 * the probe frame has its origin at the centre of the probe face, ``z_P`` along the

@@ -1,4 +1,4 @@
-"""The MJCF iiwa against the DH chain of DESIGN.md; the scene geometry against the volume."""
+"""The MJCF iiwa against the published DH chain (docs/robot.md); the scene geometry against the volume."""
 
 from __future__ import annotations
 

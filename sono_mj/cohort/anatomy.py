@@ -21,7 +21,7 @@ rasterised into a world height map with a maximum (:func:`splat_max`), which is 
 topmost surface, handles the vertebra's lordotic tilt, scoliotic tilt and axial rotation, and
 costs a few hundred thousand points per volume instead of millions of voxels.
 
-Sources of the numbers: the sonoanatomy table of DESIGN.md (vertebral body size, disc
+Sources of the numbers: the published lumbar sonoanatomy figures listed in docs/cohort.md (vertebral body size, disc
 heights, vertebra spacing, spinous tip depths, lamina depth/slope/lateral position,
 ligamentum flavum depth and its BMI dependence, facet and transverse-process positions,
 interlaminar gap, segmental lordosis), see docs/cohort.md.
@@ -40,21 +40,21 @@ DEG = np.pi / 180.0
 #: Levels modelled, cranial to caudal ("S1" is the sacrum as one piece).
 LEVELS = ("T11", "T12", "L1", "L2", "L3", "L4", "L5", "S1")
 
-#: Centre-to-centre spacing (mm) from each level to the next caudal one (DESIGN: 33-36 mm
+#: Centre-to-centre spacing (mm) from each level to the next caudal one (published: 33-36 mm
 #: in the lumbar spine, less in the lower thoracic spine).
 _SPACING = {"T11": 28.0, "T12": 31.0, "L1": 33.5, "L2": 34.5, "L3": 35.5, "L4": 35.5, "L5": 34.0}
 #: Body half-height (mm): body heights ~24-26 mm, so that spacing - height = disc height 8-10 mm.
 _BODY_HALF_HEIGHT = {"T11": 11.0, "T12": 11.5, "L1": 12.0, "L2": 12.5, "L3": 12.75, "L4": 12.75, "L5": 12.5}
 #: Body half-width (mm): ~47 mm wide (39-59) in L2-L5.
 _BODY_HALF_WIDTH = {"T11": 17.0, "T12": 18.5, "L1": 20.5, "L2": 22.0, "L3": 23.5, "L4": 24.5, "L5": 25.0}
-#: Spinous tip depth below the skin (mm) at BMI 27 (DESIGN: L1..L5 ~23, 23, 27, 33, 37).
+#: Spinous tip depth below the skin (mm) at BMI 27 (published: L1..L5 ~23, 23, 27, 33, 37).
 TIP_DEPTH = {"T11": 21.0, "T12": 22.0, "L1": 23.0, "L2": 23.0, "L3": 27.0, "L4": 33.0, "L5": 37.0, "S1": 40.0}
 #: Spinous tip height above the lamina surface (mm): laminae 22-27 mm deeper than the tip
 #: (measured from the skin-side ends); the tip of L5 is small.
 _SP_HEIGHT = {"T11": 14.0, "T12": 16.0, "L1": 19.0, "L2": 20.0, "L3": 21.0, "L4": 21.0, "L5": 18.0}
 #: Transverse-process tip (mm lateral): tips ~41-49 mm lateral, L3 the longest.
 _TP_TIP = {"T11": 26.0, "T12": 24.0, "L1": 38.0, "L2": 43.0, "L3": 47.0, "L4": 45.0, "L5": 41.0}
-#: Segmental lordosis weights (DESIGN: L1-2 4, L2-3 8, L3-4 12, L4-5 17, L5-S1 32 deg).
+#: Segmental lordosis weights (published: L1-2 4, L2-3 8, L3-4 12, L4-5 17, L5-S1 32 deg).
 _LORDOSIS_WEIGHTS = {"T11": -1.0, "T12": 2.0, "L1": 4.0, "L2": 8.0, "L3": 12.0, "L4": 17.0, "L5": 32.0}
 
 #: Bone reflectivity per part (relative amplitude of the specular echo).
@@ -454,7 +454,7 @@ class Skin:
     """Prone back surface ``w = height(u, v)`` in the patient frame.
 
     The midline height follows the spinous tips plus the published tip depths (scaled with
-    BMI: +0.65 mm per BMI unit, DESIGN); across the back, the paraspinal muscles bulge on
+    BMI: +0.65 mm per BMI unit, docs/cohort.md); across the back, the paraspinal muscles bulge on
     both sides of a midline groove and the flanks fall away.
     """
 

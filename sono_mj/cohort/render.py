@@ -1,7 +1,7 @@
 """Image formation of the synthetic volumes: echogenicity, speckle, bone, shadows, attenuation.
 
 The model is that of a volume reconstructed from a robotic sweep from above, every beam
-looking down along -z (DESIGN):
+looking down along -z (docs/cohort.md):
 
 1. *Echogenicity* ``T`` (scatterer amplitude) per voxel from the tissue layer it lies in,
    by depth below the skin: dermis (bright), subcutaneous fat (dark, with brighter fibrous

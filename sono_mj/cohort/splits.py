@@ -1,7 +1,7 @@
 """The cohort's layout and the paper's two evaluation settings.
 
 17 subjects, 41 volumes: 7 subjects scanned three times and 10 twice (which ones is drawn
-from the seed). Settings (SonoRL, DESIGN):
+from the seed). Settings (the paper, Sec. IV-A):
 
 * ``"intra"`` (intra-patient): test = 8 volumes of 8 different subjects (the last scan of
   each), train = the other 33 volumes, which cover all 17 subjects;

@@ -108,7 +108,7 @@ def _strip(name: str) -> str:
 def default_base_pose(surface: SurfaceMap, offset: float = 0.55, height: float = 0.27) -> tuple[np.ndarray, float]:
     """Base position and yaw: beside the patient, facing the centre of the start region.
 
-    The start region is x in [0.3, 0.7] W, y in [0.2, 0.8] L (DESIGN.md). The base sits
+    The start region is x in [0.3, 0.7] W, y in [0.2, 0.8] L (the paper, Sec. IV-B). The base sits
     ``offset`` metres on the -x side (the patient's left) of the region's centre and
     ``height`` below its skin; the ``home`` keyframe puts the probe face 0.55 m in front
     of the base and 0.29 m above it, pointing down (2 cm above the skin with the defaults).
