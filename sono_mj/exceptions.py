@@ -45,3 +45,7 @@ class ReachabilityError(SonoMJError):
 
 class SimulationError(SonoMJError):
     """The physics simulation went unstable (NaN state, exploding velocities)."""
+
+
+class SequenceError(SonoMJError, ValueError):
+    """A tracked frame sequence or its device-set configuration is malformed or inconsistent."""

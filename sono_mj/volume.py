@@ -259,6 +259,14 @@ def _read_itk(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
         first = str(err).strip().splitlines()
         reason = next((line for line in first if "rror" in line or "annot" in line), first[-1] if first else "")
         raise VolumeError(f"{path}: cannot read volume ({reason.strip()})") from None
+    from sono_mj.plus.sequence import frame_transform_field
+
+    tracked = frame_transform_field(image.GetMetaDataKeys())
+    if tracked is not None:
+        raise VolumeError(
+            f"{path}: a PLUS tracked frame sequence (per-frame field '{tracked}'), not a reconstructed volume; "
+            f"reconstruct it first: python -m sono_mj.reconstruct {path} --config DEVICE_SET.xml --out VOLUME.mha"
+        )
     if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
         raise VolumeError(
             f"{path}: expected a 3-D scalar volume, got {image.GetDimension()}-D with "
