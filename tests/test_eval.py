@@ -83,13 +83,51 @@ def test_episode_metrics_use_pose_errors_of_the_achieved_pose():
     assert row["success_rate"] == 1.0 and row["position_error_mm"]["std"] == 0.0
 
 
+def _greedy_rollout(env, network, case) -> tuple[int, float, float]:
+    """Reference for a checkpoint's row: the argmax of ``network`` stepped by hand from the
+    case's start, to the test-time end; ``(steps, final position error mm, orientation
+    error deg)`` as the environment reports them."""
+    import torch
+
+    obs, _ = env.reset(seed=case.seed, options={"volume_index": case.volume_index})
+    network.eval()
+    steps = 0
+    while True:
+        with torch.no_grad():
+            action = int(network(torch.as_tensor(obs[None])).argmax(1)[0])
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            return steps, float(info["position_error_mm"]), float(info["orientation_error_deg"])
+
+
+def _assert_row_is_the_greedy_rollout(row, env, network) -> None:
+    """Every case of ``row`` (steps, final errors, success) and the row's means equal the
+    hand rollout of ``network``."""
+    assert row.cases
+    for case in row.cases:
+        steps, pos, ori = _greedy_rollout(env, network, EvalCase(case.volume_index, case.case, case.seed))
+        assert case.steps == steps
+        assert case.position_error_mm == pytest.approx(pos, abs=1e-9)
+        assert case.orientation_error_deg == pytest.approx(ori, abs=1e-6)
+        assert case.success == (pos < 10.0 and ori < 10.0)
+    assert row.summary["position_error_mm"]["mean"] == pytest.approx(np.mean([c.position_error_mm for c in row.cases]))
+    assert row.summary["steps"]["mean"] == pytest.approx(np.mean([c.steps for c in row.cases]))
+
+
 # -- the protocol ------------------------------------------------------------------------
-def test_cases_are_seeded_three_per_volume():
+def test_case_seeds_depend_only_on_seed_volume_and_case():
     cases = make_cases(8, 3, seed=0)
     assert len(cases) == 24 and len({c.seed for c in cases}) == 24
-    assert [c.volume_index for c in cases[:4]] == [0, 0, 0, 1]
-    assert make_cases(8, 3, seed=0) == cases and make_cases(8, 3, seed=1) != cases
-    assert case_seed(0, 2, 1) == cases[7].seed
+    assert [(c.volume_index, c.case) for c in cases[:4]] == [(0, 0), (0, 1), (0, 2), (1, 0)]
+    # a case keeps its seed whatever the size of the table (a 4-volume quick look starts
+    # where the full table does), and another protocol seed gives other starts
+    by_key = {(c.volume_index, c.case): c.seed for c in cases}
+    assert all(by_key[(c.volume_index, c.case)] == c.seed for c in make_cases(4, 2, seed=0))
+    assert all(a.seed != b.seed for a, b in zip(make_cases(8, 3, seed=1), cases))
+    # pinned: the start seeds of the committed tables (results/*/table.json "start_seeds")
+    assert [c.seed for c in cases[:4]] == [2968811710, 3831201730, 2926792190, 3964924996]
+    assert by_key[(2, 1)] == 1961547765
 
 
 def test_baselines_every_column_finite_expert_high_random_low(baseline_eval):
@@ -162,7 +200,7 @@ def test_checkpoint_spec_parsing(tmp_path):
     assert parse_checkpoint_spec("runs/a") == (None, "runs/a")
 
 
-def test_smoke_checkpoint_evaluates_with_finite_columns(volumes, tmp_path):
+def test_smoke_checkpoint_row_is_its_greedy_rollout(volumes, tmp_path):
     torch = pytest.importorskip("torch")
     save_checkpoint = pytest.importorskip("train.checkpoint").save_checkpoint
     SonoNet16 = pytest.importorskip("train.sononet").SonoNet16
@@ -170,6 +208,8 @@ def test_smoke_checkpoint_evaluates_with_finite_columns(volumes, tmp_path):
 
     torch.manual_seed(0)
     net = SonoNet16(in_channels=4, num_outputs=10, width=0.25)
+    with torch.no_grad():  # an untrained network acts alike everywhere: make it prefer moving (+x', +y')
+        net.adaptation[-1].bias.add_(torch.tensor([3.0, 0, 2.9, 0, 0, 0, 0, 0, 0, 0]))
     # a run's final network file, as train.dqn writes it
     run = tmp_path / "run"
     run.mkdir()
@@ -186,10 +226,12 @@ def test_smoke_checkpoint_evaluates_with_finite_columns(volumes, tmp_path):
     assert p2.label == "SonoRL w/ conf" and p1.label == "smoke"
     obs = np.random.default_rng(0).integers(0, 255, size=(4, 32, 32), dtype=np.uint8)
     assert p1.act(obs, None) == p2.act(obs, None) == p3.act(obs, None)
-    result = evaluate([(p1, "checkpoint", str(run))], volumes=volumes, cases_per_volume=1, max_volumes=1,
+    result = evaluate([(p1, "checkpoint", str(run))], volumes=volumes, cases_per_volume=2, max_volumes=2,
                       max_steps=15, progress=False)
-    _assert_finite_row(result.rows[0].summary)
-    assert result.rows[0].summary["steps"]["mean"] <= 15
+    assert result.rows[0].summary["cases"] == 4 and result.rows[0].summary["steps"]["mean"] <= 15
+    env = make_env(volumes=volumes, max_steps=15, image_shape=(32, 32))
+    _assert_row_is_the_greedy_rollout(result.rows[0], env, net)
+    env.close()
 
 
 # -- rendering ----------------------------------------------------------------------------
@@ -314,9 +356,17 @@ def test_a_checkpoint_trained_by_train_dqn_evaluates(volumes, tmp_path):
     assert policy.label == "SonoRL w/o conf" and policy.env_kwargs["image_shape"] == (32, 32)
     result = evaluate([(policy, "checkpoint", str(run)), (ExpertPolicy(), "expert", "baseline")], volumes=volumes,
                       cases_per_volume=1, max_steps=20, progress=False)
-    for row in result.rows:
-        _assert_finite_row(row.summary)
-        assert row.summary["cases"] == 2
+    assert [row.summary["cases"] for row in result.rows] == [2, 2]
+    # the row is the network train.dqn wrote, rebuilt here from its file by hand
+    import torch
+    from train.sononet import SonoNet16
+
+    blob = torch.load(run / "q_network.pt", weights_only=True)
+    net = SonoNet16(**blob["net_config"])
+    net.load_state_dict(blob["state_dict"])
+    env = make_env(volumes=volumes, max_steps=20, image_shape=(32, 32))
+    _assert_row_is_the_greedy_rollout(result.rows[0], env, net)
+    env.close()
 
 
 def _cached_cohort(voxel_mm: float = 1.0) -> bool:
