@@ -160,6 +160,28 @@ def test_expert_labels_are_stored_with_agent_transitions_and_supervise_the_updat
     assert "margin_loss" not in without and float(without["loss"]) == pytest.approx(float(without["td_loss"]))
 
 
+@pytest.mark.parametrize("demo_epsilon", [0.0, 0.5])
+def test_demo_epsilon_executes_random_actions_labelled_by_the_expert(tmp_path: Path, demo_epsilon: float) -> None:
+    from sono_mj.phantom import phantom_volumes
+    from sono_mj.volume import save_volume
+    from train.checkpoint import latest_checkpoint, load_checkpoint
+    from train.dqn import main
+
+    volume = str(save_volume(phantom_volumes(1)[0], tmp_path / "phantom.npz"))
+    run = tmp_path / "run"
+    assert main(["--preset", "smoke", "--volumes", volume, "--run-dir", str(run), "--no-progress", "--threads", "1",
+                 "--pretrain-demos", "300", "--demo-init", "300", "--pretrain-updates", "2", "--iterations", "1",
+                 "--eval-episodes", "0", "--no-test-eval", "--demo-epsilon", str(demo_epsilon)]) == 0
+    _, replay = load_checkpoint(latest_checkpoint(run))
+    labelled = replay.has_transition & (replay.expert_actions >= 0)  # the demonstrations
+    assert labelled.sum() >= 250
+    off_label = float(np.mean(replay.actions[labelled] != replay.expert_actions[labelled]))
+    if demo_epsilon == 0:
+        assert off_label == 0.0  # the paper's demonstrations: the executed action is the label
+    else:
+        assert 0.3 < off_label < 0.6  # 0.5 x 9/10 of the steps execute another action than the label
+
+
 def test_augmentation_keeps_shape_dtype_and_anatomy_and_changes_pixels() -> None:
     rng = np.random.default_rng(0)
     states = torch.zeros((8, 4, 24, 20), dtype=torch.uint8)

@@ -112,6 +112,7 @@ class Config:
     grad_clip: float = _arg(0.0, "max gradient norm (0: off, as in the paper)")
     # -- demonstrations and pre-training
     pretrain_demos: int = _arg(100_000, "expert transitions collected for pre-training")
+    demo_epsilon: float = _arg(0.0, "probability that a demonstration step executes a random action; the expert's action stays its label (DART)")
     pretrain_updates: int = _arg(10_000, "pre-training updates")
     pretrain_lr: float = _arg(1e-2, "pre-training learning rate")
     margin: float = _arg(0.8, "DQfD large-margin l(a_E, a) for a != a_E")
@@ -689,6 +690,8 @@ def train(cfg: Config) -> dict[str, Any]:
     for name in ("extra_patients", "extra_scans", "curve_interval"):
         if getattr(cfg, name) < 0:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
+    if not 0.0 <= cfg.demo_epsilon <= 1.0:
+        raise SystemExit(f"--demo-epsilon must be in [0, 1], got {cfg.demo_epsilon}")
     run_dir = Path(cfg.run_dir or cfg.default_run_dir())
     iterations = cfg.resolved_iterations()
     ckpt_path = latest_checkpoint(run_dir) if cfg.resume else None
@@ -783,7 +786,13 @@ def train(cfg: Config) -> dict[str, Any]:
             bar = _progress(cfg.pretrain_demos, c["demo_steps"], "demonstrations", cfg.progress)
             while c["demo_steps"] < cfg.pretrain_demos and not stop.requested:
                 demo_actions = expert(obs, envs)
-                obs, finished = rollout.step(demo_actions, demo_actions)
+                executed = demo_actions
+                if cfg.demo_epsilon > 0:
+                    # off the expert's path, labelled by the expert: the states a policy that
+                    # errs reaches (cycles, overshoots) get a way back (Laskey et al. 2017, DART)
+                    noise = act_rng.random(len(demo_actions)) < cfg.demo_epsilon
+                    executed = np.where(noise, act_rng.integers(0, num_actions, size=len(demo_actions)), demo_actions)
+                obs, finished = rollout.step(executed, demo_actions)
                 c["demo_steps"] += cfg.num_envs
                 c["transitions"] += cfg.num_envs
                 log_episodes(finished, "demo", c["demo_steps"])
