@@ -34,6 +34,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from sono_mj.confidence import roi_slices
+
 #: Off-screen OpenGL back-ends MuJoCo may use, in order of preference.
 GL_BACKENDS = ("egl", "osmesa")
 
@@ -72,14 +74,13 @@ class ConfidenceSource:
     def __init__(self, enabled: bool = True) -> None:
         self.kind = "none"
         self._solver: Callable[[np.ndarray], np.ndarray] | None = None
-        self._roi: Callable[[tuple[int, int]], tuple[slice, slice]] = _default_roi
+        self._roi: Callable[[tuple[int, int]], tuple[slice, slice]] = roi_slices  # the one ROI rule
         if not enabled:
             return
         try:
-            from sono_mj.confidence import ConfidenceMapSolver, roi_slices
+            from sono_mj.confidence import ConfidenceMapSolver
 
             self._solver = ConfidenceMapSolver()
-            self._roi = roi_slices
             self.kind = "sono_mj.confidence"
             return
         except ImportError:
@@ -107,14 +108,6 @@ class ConfidenceSource:
         cmap = np.asarray(self._solver(image), dtype=np.float64)
         rs, cs = self.roi(cmap.shape)
         return cmap, float(cmap[rs, cs].mean())
-
-
-def _default_roi(shape: tuple[int, int]) -> tuple[slice, slice]:
-    """The paper's 110 x 90 ROI on 150 x 150, scaled and centred (used without sono_mj.confidence)."""
-    h, w = shape
-    rh, rw = max(1, round(h * 110 / 150)), max(1, round(w * 90 / 150))
-    r0, c0 = (h - rh) // 2, (w - rw) // 2
-    return slice(r0, r0 + rh), slice(c0, c0 + rw)
 
 
 def resize_frame(frame: np.ndarray, width: int) -> np.ndarray:

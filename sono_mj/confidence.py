@@ -43,31 +43,41 @@ whose source label is written last).
 from __future__ import annotations
 
 import math
+import threading
+import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from numba import njit, types
-from numba.extending import intrinsic
 
 from sono_mj.exceptions import ConfidenceError, NotPositiveDefiniteError
-from sono_mj.multifrontal import MultifrontalCholesky
-from sono_mj.simd import LANES as _W
-from sono_mj.simd import ld, st, vabs, vhmax, vhmin, vload, vmax, vmin, vsub, vzero
 
-__all__ = ["ConfidenceMapSolver", "confidence_map", "nested_dissection", "roi_slices", "ROI_SHAPE", "ROI_REFERENCE_IMAGE"]
+if TYPE_CHECKING:  # numba is imported only for backend="multifrontal"
+    from sono_mj.multifrontal import MultifrontalCholesky
+
+__all__ = [
+    "BACKENDS", "ConfidenceMapSolver", "compiled_kernels", "confidence_map", "nested_dissection", "roi_slices",
+    "system_values_numpy", "ROI_SHAPE", "ROI_REFERENCE_IMAGE",
+]
 
 #: The paper's ROI (rows, columns) on its 150 x 150 image.
 ROI_SHAPE = (110, 90)
 #: The image size the ROI is defined on.
 ROI_REFERENCE_IMAGE = (150, 150)
 
-_EPS = float(np.finfo(np.float64).eps)
-# Fused multiply-adds in the exponential's polynomial (half its instructions; also more accurate).
-_FAST_EXP = {"contract"}
-_WEIGHT_FLOOR = 1e-5
+#: ``eps`` of the normalisations (the float64 machine epsilon).
+EPS = float(np.finfo(np.float64).eps)
+#: The constant added to every edge weight.
+WEIGHT_FLOOR = 1e-5
+#: The linear-solver backends: compiled multifrontal Cholesky (numba) or SciPy's SuperLU.
+BACKENDS = ("multifrontal", "superlu")
 _MODES = ("exact",)
+# Shapes whose per-shape analysis confidence_map() keeps (least recently used dropped first).
+_ONE_OFF_SHAPES = 4
 _ND_LEAF = 4  # nested-dissection leaf side (px); measured fastest (docs/confidence.md)
 
 
@@ -164,208 +174,112 @@ def _validate(image: np.ndarray) -> np.ndarray:
     return x
 
 
-@intrinsic
-def _float_from_bits(typingctx, bits):
-    """Reinterpret an int64 as the float64 with those bits (LLVM bitcast, vectorisable)."""
-    sig = types.float64(types.int64)
+def system_values_numpy(
+    x: np.ndarray, alpha: float, beta: float, gamma: float, pos: np.ndarray, inv: np.ndarray, data: np.ndarray,
+    b: np.ndarray,
+) -> None:
+    """The confidence system of the (raw, finite, ``h >= 3``) image ``x`` in NumPy.
 
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], context.get_value_type(types.float64))
-
-    return sig, codegen
-
-
-_LOG2E = 1.4426950408889634
-_LN2_HI = 6.93147180369123816490e-01  # ln 2 split so that n * _LN2_HI is exact
-_LN2_LO = 1.90821492927058770002e-10
-
-
-@njit(cache=True, inline="always")
-def _exp_nonpositive(x):
-    """``exp(x)`` for ``x <= 0`` within about 1 ulp, in code the compiler can vectorise.
-
-    ``x = n ln2 + r`` with ``|r| <= ln2 / 2``; ``exp(r)`` by its Taylor series to ``r^13``
-    (truncation < 1e-17 relative); ``2^n`` built from its exponent bits. ``x`` below
-    -700 is taken as -700 (``exp(-700)`` ~ 1e-304): the weights add 1e-5 to it anyway.
-    libm's scalar ``exp`` made up half of the time of :func:`_system_values`.
-    """
-    x = max(x, -700.0)
-    n = np.floor(x * _LOG2E + 0.5)
-    r = (x - n * _LN2_HI) - n * _LN2_LO
-    p = 1.6059043836821613e-10  # 1/13!
-    p = p * r + 2.08767569878681e-09
-    p = p * r + 2.505210838544172e-08
-    p = p * r + 2.755731922398589e-07
-    p = p * r + 2.7557319223985893e-06
-    p = p * r + 2.48015873015873e-05
-    p = p * r + 0.0001984126984126984
-    p = p * r + 0.001388888888888889
-    p = p * r + 0.008333333333333333
-    p = p * r + 0.041666666666666664
-    p = p * r + 0.16666666666666666
-    p = p * r + 0.5
-    p = p * r + 1.0
-    p = p * r + 1.0
-    return p * _float_from_bits((np.int64(n) + 1023) << 52)
-
-
-@njit(cache=True, nogil=True)
-def _normalised_image(x, alpha, y):
-    """Steps 1-2 of the module docstring into ``y``; returns the largest absolute
-    difference across vertical edges and across all the others.
-
-    The reductions run on explicit vectors (:mod:`sono_mj.simd`): numba's own ``min``,
-    ``max`` and ``abs`` keep NaN semantics that stop LLVM from vectorising them (``x``
-    is finite, checked before). Minima and maxima are exact, so the result is the
-    same as that of plain loops.
-    """
-    h, w = x.shape
-    xf = x.ravel()
-    yf = y.ravel()
-    n = h * w
-    lo = ld(xf, 0)
-    hi = lo
-    i = 0
-    if n >= _W:
-        vlo = vload(xf, 0)
-        vhi = vlo
-        i = _W
-        while i + _W <= n:
-            v = vload(xf, i)
-            vlo = vmin(vlo, v)
-            vhi = vmax(vhi, v)
-            i += _W
-        lo = vhmin(vlo)
-        hi = vhmax(vhi)
-    while i < n:
-        lo = min(lo, ld(xf, i))
-        hi = max(hi, ld(xf, i))
-        i += 1
-    den0 = (hi - lo) + _EPS
-    for r in range(h):
-        att = 1.0 - np.exp(-alpha * (r / (h - 1)))
-        o = r * w
-        for c in range(w):
-            st(yf, o + c, (ld(xf, o + c) - lo) / den0 * att)
-    vmv = vzero()
-    vmo = vzero()  # horizontal, diagonal and anti-diagonal share the +gamma
-    mv = 0.0
-    mo = 0.0
-    for r in range(h):
-        o = r * w
-        c = 0
-        while c + _W <= w - 1:
-            vmo = vmax(vmo, vabs(vsub(vload(yf, o + c + 1), vload(yf, o + c))))
-            c += _W
-        while c < w - 1:
-            mo = max(mo, abs(ld(yf, o + c + 1) - ld(yf, o + c)))
-            c += 1
-        if r > 0:
-            u = o - w
-            c = 0
-            while c + _W <= w:
-                vmv = vmax(vmv, vabs(vsub(vload(yf, o + c), vload(yf, u + c))))
-                c += _W
-            while c < w:
-                mv = max(mv, abs(ld(yf, o + c) - ld(yf, u + c)))
-                c += 1
-            c = 0
-            while c + _W <= w - 1:
-                vmo = vmax(vmo, vabs(vsub(vload(yf, o + c + 1), vload(yf, u + c))))
-                vmo = vmax(vmo, vabs(vsub(vload(yf, o + c), vload(yf, u + c + 1))))
-                c += _W
-            while c < w - 1:
-                mo = max(mo, abs(ld(yf, o + c + 1) - ld(yf, u + c)), abs(ld(yf, o + c) - ld(yf, u + c + 1)))
-                c += 1
-    return max(mv, vhmax(vmv)), max(mo, vhmax(vmo))
-
-
-@njit(cache=True, nogil=True, fastmath=_FAST_EXP)
-def _system_values(x, alpha, beta, gamma, pos, inv, data, b):
-    """Fill the confidence system of the (raw, finite, h >= 3) image ``x``.
-
-    Writes ``data``, the lower-triangular CSC values of ``P L_UU P^T`` (``pos[v]`` is the
-    CSC position of value ``v`` of the layout ``[degrees (n) | vertical | horizontal |
-    diagonal | anti-diagonal]`` between unknowns), and ``b``, the right-hand side in
-    elimination order (``inv[u]`` is the position of unknown ``u``). Edge weights as in
-    the module docstring: vertical ``(r, c)-(r+1, c)``, horizontal ``(r, c)-(r, c+1)``,
-    diagonal ``(r, c)-(r+1, c+1)``, anti-diagonal ``(r, c+1)-(r+1, c)``.
+    Writes ``data``, the lower-triangular CSC values of ``P L_UU P^T``, and ``b``, the
+    right-hand side in elimination order (steps 1-4 of the module docstring). ``pos[v]``
+    is the CSC position of value ``v`` of the layout ``[degrees of the n unknowns |
+    vertical | horizontal | diagonal | anti-diagonal edges between unknowns]`` (row-major
+    within each block); ``inv[u]`` is the elimination position of the row-major unknown
+    ``u = (r - 1) w + c``. Edges: vertical ``(r, c)-(r+1, c)``, horizontal ``(r, c)-(r, c+1)``,
+    diagonal ``(r, c)-(r+1, c+1)``, anti-diagonal ``(r, c+1)-(r+1, c)``. The backend
+    ``"superlu"`` uses this; :func:`sono_mj.confidence_kernels.system_values` is the same
+    in one compiled pass, checked against this on first use (:func:`compiled_kernels`).
     """
     h, w = x.shape
     nr = h - 2
-    n = nr * w
-    y = np.empty((h, w))
-    mv, mo = _normalised_image(x, alpha, y)
-    den1 = max(mv, mo) + _EPS
+    att = 1.0 - np.exp(-alpha * (np.arange(h) / (h - 1)))
+    y = (x - x.min()) / ((x.max() - x.min()) + EPS) * att[:, None]
+    dv = np.abs(y[1:, :] - y[:-1, :])
+    dh = np.abs(y[:, 1:] - y[:, :-1])
+    dd = np.abs(y[1:, 1:] - y[:-1, :-1])
+    da = np.abs(y[1:, :-1] - y[:-1, 1:])
+    mv = float(dv.max(initial=0.0))
+    mo = max(float(dh.max(initial=0.0)), float(dd.max(initial=0.0)), float(da.max(initial=0.0)))
+    den1 = max(mv, mo) + EPS
     m2 = mv / den1
     if w > 1:
         m2 = max(m2, mo / den1 + gamma)
-    k = -beta / (m2 + _EPS)
-    # Weights in contiguous arrays first, so that the exponentials vectorise.
-    wv = np.empty((h - 1, w))
-    wh = np.empty((h, w - 1))
-    wd = np.empty((h - 1, w - 1))
-    wa = np.empty((h - 1, w - 1))
-    kd = k / den1
-    kg = k * gamma
-    for r in range(h - 1):
-        for c in range(w):
-            wv[r, c] = _exp_nonpositive(kd * abs(y[r + 1, c] - y[r, c])) + _WEIGHT_FLOOR
-    for r in range(h):
-        for c in range(w - 1):
-            wh[r, c] = _exp_nonpositive(kd * abs(y[r, c + 1] - y[r, c]) + kg) + _WEIGHT_FLOOR
-    for r in range(h - 1):
-        for c in range(w - 1):
-            wd[r, c] = _exp_nonpositive(kd * abs(y[r + 1, c + 1] - y[r, c]) + kg) + _WEIGHT_FLOOR
-            wa[r, c] = _exp_nonpositive(kd * abs(y[r + 1, c] - y[r, c + 1]) + kg) + _WEIGHT_FLOOR
+    den2 = m2 + EPS
+    wv = np.exp(-beta * (dv / den1) / den2) + WEIGHT_FLOOR
+    wh = np.exp(-beta * (dh / den1 + gamma) / den2) + WEIGHT_FLOOR
+    wd = np.exp(-beta * (dd / den1 + gamma) / den2) + WEIGHT_FLOOR
+    wa = np.exp(-beta * (da / den1 + gamma) / den2) + WEIGHT_FLOOR
     deg = np.zeros((h, w))
+    deg[:-1, :] += wv
+    deg[1:, :] += wv
+    deg[:, :-1] += wh
+    deg[:, 1:] += wh
+    deg[:-1, :-1] += wd
+    deg[1:, 1:] += wd
+    deg[:-1, 1:] += wa
+    deg[1:, :-1] += wa
+    data[pos] = np.concatenate([
+        deg[1:-1, :].ravel(), -wv[1:nr, :].ravel(), -wh[1:nr + 1, :].ravel(), -wd[1:nr, :].ravel(),
+        -wa[1:nr, :].ravel(),
+    ])
+    top = wv[0, :].copy()  # edges from the source row into row 1
+    top[1:] += wd[0, :]
+    top[:-1] += wa[0, :]
     b[:] = 0.0
-    base_h = n + (nr - 1) * w
-    base_d = base_h + nr * (w - 1)
-    base_a = base_d + (nr - 1) * (w - 1)
-    for r in range(h - 1):
-        for c in range(w):
-            wt = wv[r, c]
-            deg[r, c] += wt
-            deg[r + 1, c] += wt
-            if r == 0:
-                b[inv[c]] += wt
-            elif r + 1 <= nr:
-                data[pos[n + (r - 1) * w + c]] = -wt
-    for r in range(h):
-        for c in range(w - 1):
-            wt = wh[r, c]
-            deg[r, c] += wt
-            deg[r, c + 1] += wt
-            if 1 <= r <= nr:
-                data[pos[base_h + (r - 1) * (w - 1) + c]] = -wt
-    for r in range(h - 1):
-        for c in range(w - 1):
-            wdi = wd[r, c]
-            wai = wa[r, c]
-            deg[r, c] += wdi
-            deg[r + 1, c + 1] += wdi
-            deg[r, c + 1] += wai
-            deg[r + 1, c] += wai
-            if r == 0:
-                b[inv[c + 1]] += wdi
-                b[inv[c]] += wai
-            elif r + 1 <= nr:
-                data[pos[base_d + (r - 1) * (w - 1) + c]] = -wdi
-                data[pos[base_a + (r - 1) * (w - 1) + c]] = -wai
-    for r in range(1, h - 1):
-        for c in range(w):
-            data[pos[(r - 1) * w + c]] = deg[r, c]
+    b[inv[:w]] = top
 
 
-@njit(cache=True, nogil=True)
-def _unknowns_into_map(y, inv, out):
-    """``out[1:-1]`` = the solution ``y`` (elimination order) in pixel order, clipped to [0, 1]
-    (the exact map lies in [0, 1]; rounding can step outside it by ~1e-16)."""
+def _unknowns_into_map_numpy(y: np.ndarray, inv: np.ndarray, out: np.ndarray) -> None:
+    """``out[1:-1]`` = the solution ``y`` (elimination order) in pixel order, clipped to [0, 1]."""
     h, w = out.shape
-    for r in range(1, h - 1):
-        for c in range(w):
-            out[r, c] = min(max(y[inv[(r - 1) * w + c]], 0.0), 1.0)
+    out[1:-1, :] = np.clip(y[inv].reshape(h - 2, w), 0.0, 1.0)
+
+
+_KERNELS_LOCK = threading.Lock()
+_KERNELS: list[ModuleType | None] = []  # [] until first asked; then [module] or [None]
+
+
+def compiled_kernels() -> ModuleType | None:
+    """:mod:`sono_mj.confidence_kernels` if the compiled path works in this process, else None.
+
+    The first call imports the kernels (numba, :mod:`sono_mj.multifrontal`) and runs
+    :func:`_self_check`: maps of small images by the compiled path (values, the
+    multifrontal factorisation with its loop and its BLAS kernels, the two-thread split)
+    against the NumPy/SuperLU path. If the import, the compilation or the check fails, it
+    warns once (``RuntimeWarning``, naming the cause) and every later call returns None:
+    solvers asking for ``"multifrontal"`` then use ``"superlu"``.
+    """
+    with _KERNELS_LOCK:
+        if not _KERNELS:
+            try:
+                from sono_mj import confidence_kernels
+
+                _self_check(confidence_kernels)
+                _KERNELS.append(confidence_kernels)
+            except Exception as exc:  # noqa: BLE001 - any failure of the compiled path means: fall back
+                _KERNELS.append(None)
+                warnings.warn(
+                    "sono_mj.confidence: the compiled multifrontal solver is not usable in this process "
+                    f"({type(exc).__name__}: {exc}); confidence maps use backend='superlu' instead (the same maps "
+                    "to ~1e-11, ~10x slower). The compiled path needs numba (pyproject.toml gives the tested range).",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        return _KERNELS[0]
+
+
+def _resolve_backend(backend: str) -> str:
+    """The backend a solver asking for ``backend`` uses (``"multifrontal"`` falls back)."""
+    if backend not in BACKENDS:
+        raise ConfidenceError(f"confidence backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "multifrontal" and compiled_kernels() is None:
+        return "superlu"
+    return backend
+
+
+def _kernels_for(backend: str) -> ModuleType | None:
+    """The compiled kernels for a resolved ``backend`` (None for "superlu")."""
+    return compiled_kernels() if backend == "multifrontal" else None
 
 
 @dataclass
@@ -375,21 +289,27 @@ class _GridSystem:
     shape: tuple[int, int]
     n: int  # unknowns, (h-2) * w
     inv: np.ndarray  # inv[u] = elimination position of row-major unknown u
-    pos: np.ndarray  # CSC position of each value of the _system_values layout
+    pos: np.ndarray  # CSC position of each value of the system_values layout
     indptr: np.ndarray  # lower triangle of P A P^T, CSC
     indices: np.ndarray
     backend: str
     _chol: "MultifrontalCholesky | None" = None
+    _kernels: ModuleType | None = None  # sono_mj.confidence_kernels for "multifrontal"
     _csc_full: sp.csc_matrix | None = None
     _full_map: np.ndarray | None = None  # full symmetric CSC data = lower data[_full_map]
 
     @classmethod
-    def build(cls, shape: tuple[int, int], backend: str, parallel: bool = True) -> "_GridSystem":
+    def build(
+        cls, shape: tuple[int, int], backend: str, parallel: bool = True, blas_min_work: float | None = None,
+        kernels: ModuleType | None = None,
+    ) -> "_GridSystem":
+        """The system of ``shape`` for ``backend``; ``"multifrontal"`` needs ``kernels``, the
+        compiled module (:func:`compiled_kernels`)."""
         h, w = shape
         nr = h - 2
         n = nr * w
         ids = np.arange(n).reshape(nr, w)
-        # Value layout of _system_values: [diag (n) | vertical | horizontal | diag | anti].
+        # Value layout of system_values: [diag (n) | vertical | horizontal | diag | anti].
         blocks_i = [ids.ravel()]
         blocks_j = [ids.ravel()]
         blocks_i += [ids[:-1, :].ravel(), ids[:, :-1].ravel(), ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()]
@@ -412,7 +332,14 @@ class _GridSystem:
         sysm = cls(shape=shape, n=n, inv=inv.astype(np.int32), pos=pos.astype(np.int32), indptr=indptr,
                    indices=row_s, backend=backend)
         if backend == "multifrontal":
-            sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes, parallel=parallel)
+            from sono_mj.multifrontal import MultifrontalCholesky
+
+            if kernels is None:
+                raise ConfidenceError("backend 'multifrontal' needs the compiled kernels (compiled_kernels())")
+            sysm._kernels = kernels
+
+            extra = {} if blas_min_work is None else {"blas_min_work": blas_min_work}
+            sysm._chol = MultifrontalCholesky(indptr, row_s, supernodes, parallel=parallel, **extra)
         else:
             # Full symmetric CSC of P A P^T for SuperLU (natural column order).
             lower = np.arange(row_s.size)
@@ -439,6 +366,57 @@ class _GridSystem:
         lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         return lu.solve(b)
 
+    def confidence_map(self, x: np.ndarray, alpha: float, beta: float, gamma: float) -> np.ndarray:
+        """The map of the validated float64 image ``x`` (of this system's shape, ``h >= 3``)."""
+        h, w = x.shape
+        out = np.zeros((h, w))
+        out[0, :] = 1.0
+        data = np.empty(self.indices.size)
+        b = np.empty(self.n)
+        if self._kernels is not None:
+            self._kernels.system_values(x, alpha, beta, gamma, self.pos, self.inv, data, b)
+            self._kernels.unknowns_into_map(self.solve(data, b), self.inv, out)
+        else:
+            system_values_numpy(x, alpha, beta, gamma, self.pos, self.inv, data, b)
+            _unknowns_into_map_numpy(self.solve(data, b), self.inv, out)
+        return out
+
+
+def _self_check(kernels: ModuleType) -> None:
+    """Compare the compiled path with the NumPy/SuperLU one on two small random images.
+
+    A 52 x 45 image (2250 unknowns: the two-thread split where two cores are free) through
+    the loop kernels and a 9 x 13 one with every front through BLAS; both must agree
+    with SuperLU to 1e-9 (they agree to ~1e-13). Raises ConfidenceError otherwise.
+    """
+    rng = np.random.default_rng(20261217)
+    for shape, blas_min_work in (((52, 45), None), ((9, 13), 0.0)):
+        x = rng.integers(0, 256, size=shape).astype(np.float64)
+        ref = _GridSystem.build(shape, "superlu").confidence_map(x, 2.0, 90.0, 0.05)
+        fast = _GridSystem.build(shape, "multifrontal", blas_min_work=blas_min_work, kernels=kernels)
+        err = float(np.abs(fast.confidence_map(x, 2.0, 90.0, 0.05) - ref).max())
+        if not err <= 1e-9:
+            raise ConfidenceError(f"self-check of the compiled solver: {shape} map differs from SuperLU's by {err:.3g}")
+
+
+def _check_parameters(alpha: float, beta: float, gamma: float, mode: str) -> tuple[float, float, float]:
+    """``(alpha, beta, gamma)`` as floats, or ConfidenceError naming the bad parameter."""
+    for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
+        if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(float(value)):
+            raise ConfidenceError(f"confidence parameter {name} must be a finite number, got {value!r}")
+        if float(value) < 0:
+            raise ConfidenceError(f"confidence parameter {name} must be >= 0, got {value!r}")
+    if mode not in _MODES:
+        raise ConfidenceError(f"confidence mode must be one of {_MODES}, got {mode!r}")
+    return float(alpha), float(beta), float(gamma)
+
+
+def _seeds_only(shape: tuple[int, int]) -> np.ndarray:
+    """The map of an image of at most 2 rows: row 0 is 1, the others 0 (all seeds)."""
+    out = np.zeros(shape)
+    out[0, :] = 1.0
+    return out
+
 
 class ConfidenceMapSolver:
     """Confidence maps for a stream of images, reusing per-shape work.
@@ -447,12 +425,18 @@ class ConfidenceMapSolver:
         alpha: attenuation coefficient of the depth weighting ``1 - exp(-alpha d)``.
         beta: sensitivity of the edge weights ``exp(-beta s) + 1e-5``.
         gamma: penalty added to horizontal and diagonal edge differences.
-        mode: ``"exact"`` -- the Dirichlet problem solved by a direct sparse Cholesky
-            factorisation (agrees with MONAI to ~1e-11).
+        mode: ``"exact"`` -- the Dirichlet problem solved by a direct sparse factorisation
+            (agrees with MONAI to ~1e-11).
         parallel: factor the two halves of the grid on two threads (when the process
             may use two cores). Pass False where several processes already share the
             cores, e.g. one environment per worker process: the result is the same to
             rounding, one map takes ~2x as long, and the cores are not oversubscribed.
+        backend: ``"multifrontal"`` (default): the compiled multifrontal Cholesky
+            factorisation (:mod:`sono_mj.multifrontal`, numba); if it cannot be built in
+            this process or fails its self-check (:func:`compiled_kernels`), one
+            ``RuntimeWarning`` and ``"superlu"`` instead. ``"superlu"``: NumPy for the
+            system and SciPy's SuperLU (same ordering) for the solve, no numba at all;
+            the same maps to rounding, ~10x slower. :attr:`backend` is the one in use.
 
     ``solver(image)`` returns the (h, w) float64 map in [0, 1]; ``solver.roi_mean(image)``
     the mean over :func:`roi_slices` (the paper's c_t). For each new image shape the
@@ -463,28 +447,25 @@ class ConfidenceMapSolver:
     Not thread-safe (one solver per env).
 
     Raises:
-        ConfidenceError: bad parameters, or (on call) a non-2-D, empty, non-numeric or
-            non-finite image.
+        ConfidenceError: bad parameters or backend, or (on call) a non-2-D, empty,
+            non-numeric or non-finite image.
     """
 
     def __init__(
-        self, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05, mode: str = "exact", parallel: bool = True
+        self,
+        alpha: float = 2.0,
+        beta: float = 90.0,
+        gamma: float = 0.05,
+        mode: str = "exact",
+        parallel: bool = True,
+        backend: str = "multifrontal",
     ) -> None:
-        for name, value in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
-            if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(float(value)):
-                raise ConfidenceError(f"confidence parameter {name} must be a finite number, got {value!r}")
-            if float(value) < 0:
-                raise ConfidenceError(f"confidence parameter {name} must be >= 0, got {value!r}")
-        if mode not in _MODES:
-            raise ConfidenceError(f"confidence mode must be one of {_MODES}, got {mode!r}")
-        self.alpha = float(alpha)
-        self.beta = float(beta)
-        self.gamma = float(gamma)
+        self.alpha, self.beta, self.gamma = _check_parameters(alpha, beta, gamma, mode)
         self.mode = mode
         self.parallel = bool(parallel)
-        #: "multifrontal" (sono_mj.multifrontal) or "superlu" (SciPy, same ordering; the slower
-        #: reference the benchmark and the tests compare against).
-        self.backend = "multifrontal"
+        self.requested_backend = backend
+        #: The backend in use: ``backend``, or "superlu" where "multifrontal" is not usable.
+        self.backend = _resolve_backend(backend)
         self._systems: dict[tuple[int, int], _GridSystem] = {}
         # The last image and its map: a step whose move was rejected (tilt limit) images
         # the same pose again, and an identical image has an identical map.
@@ -496,10 +477,14 @@ class ConfidenceMapSolver:
         state["_last"] = None
         return state
 
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.backend = _resolve_backend(self.requested_backend)  # what works in this process
+
     def _system(self, shape: tuple[int, int]) -> _GridSystem:
         sysm = self._systems.get(shape)
         if sysm is None:
-            sysm = _GridSystem.build(shape, self.backend, self.parallel)
+            sysm = _GridSystem.build(shape, self.backend, self.parallel, kernels=_kernels_for(self.backend))
             self._systems[shape] = sysm
         return sysm
 
@@ -509,16 +494,9 @@ class ConfidenceMapSolver:
         last = self._last
         if last is not None and last[0].shape == x.shape and np.array_equal(last[0], x):
             return last[1].copy()
-        h, w = x.shape
-        out = np.zeros((h, w))
-        out[0, :] = 1.0
-        if h <= 2:
-            return out
-        sysm = self._system((h, w))
-        data = np.empty(sysm.indices.size)
-        b = np.empty(sysm.n)
-        _system_values(x, self.alpha, self.beta, self.gamma, sysm.pos, sysm.inv, data, b)
-        _unknowns_into_map(sysm.solve(data, b), sysm.inv, out)
+        if x.shape[0] <= 2:
+            return _seeds_only(x.shape)
+        out = self._system(x.shape).confidence_map(x, self.alpha, self.beta, self.gamma)
         self._last = (x, out.copy())
         return out
 
@@ -529,12 +507,43 @@ class ConfidenceMapSolver:
         return float(cmap[rs, cs].mean())
 
 
+# confidence_map()'s per-shape analyses, shared by all its calls (any parameters: they do not
+# change the pattern), at most _ONE_OFF_SHAPES of them; the lock serialises callers on threads.
+_ONE_OFF_LOCK = threading.Lock()
+_ONE_OFF_SYSTEMS: "OrderedDict[tuple[tuple[int, int], str, bool], _GridSystem]" = OrderedDict()
+
+
 def confidence_map(
-    image: np.ndarray, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05, mode: str = "exact"
+    image: np.ndarray,
+    alpha: float = 2.0,
+    beta: float = 90.0,
+    gamma: float = 0.05,
+    mode: str = "exact",
+    backend: str = "multifrontal",
+    parallel: bool = True,
 ) -> np.ndarray:
     """One-off confidence map of ``image``; see :class:`ConfidenceMapSolver` and the module docstring.
 
-    For a stream of images create one :class:`ConfidenceMapSolver` and call it, so the
-    per-shape ordering and symbolic factorisation are reused.
+    The per-shape work (ordering, pattern, symbolic factorisation) is cached across
+    calls, for the last four shapes seen, so that a loop of calls costs about what a
+    :class:`ConfidenceMapSolver` stream does (``benchmarks/bench_confidence.py``:
+    ``one_off_ratio_*``). Calls from several threads are serialised. A
+    :class:`ConfidenceMapSolver` is still the tool for a stream: it also skips repeated
+    images, and one per thread runs in parallel.
     """
-    return ConfidenceMapSolver(alpha, beta, gamma, mode)(image)
+    alpha, beta, gamma = _check_parameters(alpha, beta, gamma, mode)
+    backend = _resolve_backend(backend)
+    x = _validate(image)
+    if x.shape[0] <= 2:
+        return _seeds_only(x.shape)
+    key = (x.shape, backend, bool(parallel))
+    with _ONE_OFF_LOCK:
+        sysm = _ONE_OFF_SYSTEMS.get(key)
+        if sysm is None:
+            sysm = _GridSystem.build(x.shape, backend, parallel, kernels=_kernels_for(backend))
+            _ONE_OFF_SYSTEMS[key] = sysm
+            while len(_ONE_OFF_SYSTEMS) > _ONE_OFF_SHAPES:
+                _ONE_OFF_SYSTEMS.popitem(last=False)
+        else:
+            _ONE_OFF_SYSTEMS.move_to_end(key)
+        return sysm.confidence_map(x, alpha, beta, gamma)

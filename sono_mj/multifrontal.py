@@ -67,6 +67,7 @@ from numba.extending import get_cython_function_address
 from threadpoolctl import ThreadpoolController
 
 from sono_mj.exceptions import NotPositiveDefiniteError
+from sono_mj.simd import JIT_OPTIONS
 from sono_mj.simd import LANES as _W
 from sono_mj.simd import ld, st, vbcast, vfnma, vhsum, vload, vmul, vstore, vzero
 
@@ -110,7 +111,7 @@ _PARALLEL_MIN_N = 2000
 # --- vector helpers (offsets into one storage array; no slices, see sono_mj.simd) ---------
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _zero(a, o, n):
     """``a[o : o + n] = 0``."""
     z = vzero()
@@ -123,7 +124,7 @@ def _zero(a, o, n):
         i += 1
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _scale(a, o, c, n):
     """``a[o : o + n] *= c``."""
     cv = vbcast(c)
@@ -136,7 +137,7 @@ def _scale(a, o, c, n):
         i += 1
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _axpy(dst, d0, src, s0, c, n):
     """``dst[d0 : d0 + n] -= c * src[s0 : s0 + n]``."""
     cv = vbcast(c)
@@ -149,7 +150,7 @@ def _axpy(dst, d0, src, s0, c, n):
         i += 1
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _dot(a, ao, b, bo, n):
     """``a[ao : ao + n] . b[bo : bo + n]``."""
     acc = vzero()
@@ -167,7 +168,7 @@ def _dot(a, ao, b, bo, n):
 # --- dense kernels of one front ------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _rank4_column(dst, d0, p, b0, b1, b2, b3, z1, z2, z3, jc, js, n):
     """``dst[d0 + i] -= sum_c z_c p[b_c + jc] p[b_c + js + i]`` for ``i < n`` (``z_0 = 1``).
 
@@ -197,7 +198,7 @@ def _rank4_column(dst, d0, p, b0, b1, b2, b3, z1, z2, z3, jc, js, n):
         i += 1
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _rank4_tile(dst, d0, ldd, p, b0, b1, b2, b3, z1, z2, z3, j, n):
     """:func:`_rank4_column` for the four trailing columns ``j .. j+3`` in one pass.
 
@@ -250,7 +251,7 @@ def _rank4_tile(dst, d0, ldd, p, b0, b1, b2, b3, z1, z2, z3, j, n):
             _rank4_column(dst, d0 + c * ldd + i, p, b0, b1, b2, b3, z1, z2, z3, j + c, j + i, n - i)
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT_OPTIONS, nogil=True)
 def _partial_factor_blas(lstore, po, arena, bo, m, s, chars, ints, alpha):
     """``dpotrf`` on F11, ``dtrsm`` for L21 (both in the panel), ``dsyrk`` into the block.
 
@@ -279,7 +280,7 @@ def _partial_factor_blas(lstore, po, arena, bo, m, s, chars, ints, alpha):
     return 0
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _partial_factor_loops(lstore, po, arena, bo, m, s):
     """The same as :func:`_partial_factor_blas` in compiled loops (small fronts).
 
@@ -328,7 +329,7 @@ def _partial_factor_loops(lstore, po, arena, bo, m, s):
     return 0
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _assemble(data, indptr, orig_off, st_, s, m, lstore, po, arena, bo):
     """Zero a front's panel (``s x m`` at ``lstore[po]``) and block (``r x r`` at
     ``arena[bo]``), each in one pass (unused upper triangles included: fewer, longer
@@ -341,7 +342,7 @@ def _assemble(data, indptr, orig_off, st_, s, m, lstore, po, arena, bo):
         st(lstore, o, ld(lstore, o) + ld(data, e))
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _extend_add(child, co, rc, rel, ro, lstore, ppo, parena, pbo, mp, sp_):
     """Add an update block (``rc x rc`` at ``child[co]``, lower triangle) into the parent front.
 
@@ -368,7 +369,7 @@ def _extend_add(child, co, rc, rel, ro, lstore, ppo, parena, pbo, mp, sp_):
                 st(parena, o, ld(parena, o) + ld(child, u + b))
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, alloc_ptr, alloc, rel_ptr, rel,
                   use_blas, l_ptr, lstore, arena, slot_off, fused, y, fronts, tmp):
     """Factor supernodes ``lo .. hi-1`` (a union of whole subtrees); with ``fused``, also
@@ -422,7 +423,7 @@ def _factor_range(lo, hi, data, indptr, orig_off, sn_start, fr_ptr, parent, allo
     return 0
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l_ptr, lstore, block_a, ca, block_b, cb,
                  use_blas, fused, y, fronts, tmp):
     """Assemble the root (no update block) from A and the update blocks of its two
@@ -451,7 +452,7 @@ def _factor_root(root, data, indptr, orig_off, sn_start, fr_ptr, rel_ptr, rel, l
     return 0
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, inline="always")
 def _front_layout(t, sn_start, fr_ptr, l_ptr):
     """Front ``t``'s first column, ``s``, ``m``, ``r``, its panel's offset in the factor
     storage and the position of its rows ``R_t`` in ``fronts``."""
@@ -461,7 +462,7 @@ def _front_layout(t, sn_start, fr_ptr, l_ptr):
     return st_, s, m, m - s, l_ptr[t], fr_ptr[t] + s
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST, inline="always")
 def _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """The forward substitution step of supernode ``t``: ``y_S <- L11^{-1} y_S`` column by
     column, then ``u = L21 y_S`` (four columns per pass over ``u``) and ``y[R] -= u``."""
@@ -499,14 +500,14 @@ def _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
         st(y, q, ld(y, q) + ld(tmp, i))
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _forward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """``y <- L^{-1} y`` restricted to the supernodes ``lo .. hi-1`` (elimination order)."""
     for t in range(lo, hi):
         _forward_front(y, t, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp)
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@njit(**JIT_OPTIONS, nogil=True, fastmath=_FAST)
 def _backward(y, lo, hi, sn_start, fr_ptr, fronts, l_ptr, lstore, tmp):
     """``y <- L^{-T} y`` restricted to the supernodes ``hi-1 .. lo`` (reverse order).
 

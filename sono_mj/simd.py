@@ -21,22 +21,41 @@ than four elements are done with :func:`ld`/:func:`st`: masked vector stores are
 correct but, on the Intel cores measured, a later load that overlaps a masked store
 waits for it to retire (a leaf front took 2.7 us with masked tails, 1.3 us with scalar
 ones). Four lanes rather than eight: the columns are short, so the tails would grow.
+
+**Checked mode.** With the environment variable ``SONO_MJ_CHECKED=1`` set before this
+module is imported, :func:`vload`, :func:`vstore`, :func:`ld` and :func:`st` check that
+the elements ``idx .. idx + k - 1`` they touch (``k`` = :data:`LANES` or 1) lie in
+``0 .. arr.size - 1`` and raise :class:`IndexError` naming the offset and the size
+instead of reading or writing outside the array; :data:`JIT_OPTIONS`, which every kernel
+built on these functions passes to ``numba.njit``, then also turns on numba's own bounds
+checks of ``a[i]`` and turns off the on-disk cache (a cached unchecked build would be
+loaded otherwise: numba's cache key does not see the variable). Unset (the default), the
+functions compile to the bare loads and stores above. ``tests/test_simd.py`` runs the
+solver's tests in a subprocess in checked mode.
 """
 
 from __future__ import annotations
 
+import os
+
 from llvmlite import ir
-from numba import types
+from numba import njit, types
 from numba.core import cgutils
+from numba.core.errors import TypingError
 from numba.extending import intrinsic, models, register_model
 
 __all__ = [
-    "LANES", "vec", "vload", "vstore", "vbcast", "vzero", "vfnma", "vadd", "vsub", "vmul", "vabs", "vmax", "vmin",
+    "CHECKED", "JIT_OPTIONS", "LANES", "vec", "vload", "vstore", "vbcast", "vzero", "vfnma", "vadd", "vsub", "vmul", "vabs", "vmax", "vmin",
     "vhsum", "vhmax", "vhmin", "ld", "st",
 ]
 
 #: Lanes of :data:`vec`.
 LANES = 4
+#: Bounds-checked loads and stores (``SONO_MJ_CHECKED`` set to anything but "" or "0").
+CHECKED: bool = os.environ.get("SONO_MJ_CHECKED", "0").strip() not in ("", "0")
+#: ``numba.njit`` options for kernels built on this module: cached on disk unless checked,
+#: numba's own indexing bounds-checked when checked.
+JIT_OPTIONS: dict[str, bool] = {"cache": not CHECKED, "boundscheck": CHECKED}
 _VT = ir.VectorType(ir.DoubleType(), LANES)
 _I32 = ir.IntType(32)
 
@@ -56,6 +75,13 @@ class _VecModel(models.PrimitiveModel):
         super().__init__(dmm, fe_type, _VT)
 
 
+def _require_flat(arr, name: str) -> None:
+    """Typing-time check: the offsets address a 1-D C-contiguous array (element ``idx`` at
+    ``data + idx``), whatever the mode."""
+    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.layout == "C"):
+        raise TypingError(f"sono_mj.simd.{name} needs a 1-D C-contiguous array, got {arr}")
+
+
 def _element_ptr(context, builder, arrty, arr, idx):
     data = context.make_array(arrty)(context, builder, arr).data
     return builder.gep(data, [idx], inbounds=True)
@@ -70,6 +96,7 @@ def _fmuladd(builder, a, b, c):
 @intrinsic
 def vload(typingctx, arr, idx):
     """``arr[idx : idx + LANES]`` as a vector (no alignment needed)."""
+    _require_flat(arr, "vload")
 
     def codegen(context, builder, sig, args):
         ptr = builder.bitcast(_element_ptr(context, builder, sig.args[0], args[0], args[1]), _VT.as_pointer())
@@ -81,6 +108,7 @@ def vload(typingctx, arr, idx):
 @intrinsic
 def vstore(typingctx, arr, idx, v):
     """``arr[idx : idx + LANES] = v``."""
+    _require_flat(arr, "vstore")
 
     def codegen(context, builder, sig, args):
         ptr = builder.bitcast(_element_ptr(context, builder, sig.args[0], args[0], args[1]), _VT.as_pointer())
@@ -221,6 +249,7 @@ def vhsum(typingctx, v):
 @intrinsic
 def ld(typingctx, arr, idx):
     """``arr[idx]`` for ``0 <= idx < arr.size`` (no negative-index or bounds handling)."""
+    _require_flat(arr, "ld")
 
     def codegen(context, builder, sig, args):
         return builder.load(_element_ptr(context, builder, sig.args[0], args[0], args[1]))
@@ -231,6 +260,7 @@ def ld(typingctx, arr, idx):
 @intrinsic
 def st(typingctx, arr, idx, x):
     """``arr[idx] = x`` for ``0 <= idx < arr.size``."""
+    _require_flat(arr, "st")
 
     def codegen(context, builder, sig, args):
         x = context.cast(builder, args[2], sig.args[2], sig.args[0].dtype)
@@ -238,3 +268,40 @@ def st(typingctx, arr, idx, x):
         return context.get_dummy_value()
 
     return types.none(arr, idx, x), codegen
+
+
+if CHECKED:
+    _vload_unchecked, _vstore_unchecked, _ld_unchecked, _st_unchecked = vload, vstore, ld, st
+
+    @njit(inline="always")
+    def _check_range(arr, idx, k):
+        """Raise IndexError unless ``arr`` has elements ``idx .. idx + k - 1``."""
+        if idx < 0 or idx + k > arr.size:
+            raise IndexError(
+                "sono_mj.simd (SONO_MJ_CHECKED): elements " + str(idx) + " .. " + str(idx + k - 1)
+                + " outside an array of " + str(arr.size)
+            )
+
+    @njit(inline="always")
+    def vload(arr, idx):  # noqa: F811 - the checked variant
+        """Checked :func:`vload`."""
+        _check_range(arr, idx, LANES)
+        return _vload_unchecked(arr, idx)
+
+    @njit(inline="always")
+    def vstore(arr, idx, v):  # noqa: F811
+        """Checked :func:`vstore`."""
+        _check_range(arr, idx, LANES)
+        _vstore_unchecked(arr, idx, v)
+
+    @njit(inline="always")
+    def ld(arr, idx):  # noqa: F811
+        """Checked :func:`ld`."""
+        _check_range(arr, idx, 1)
+        return _ld_unchecked(arr, idx)
+
+    @njit(inline="always")
+    def st(arr, idx, x):  # noqa: F811
+        """Checked :func:`st`."""
+        _check_range(arr, idx, 1)
+        _st_unchecked(arr, idx, x)

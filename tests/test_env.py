@@ -135,18 +135,35 @@ def test_bad_options(volumes):
         env.reset(options={"volume_index": 5})
 
 
-def test_confidence_option_is_real_or_refused(volumes):
-    try:
-        import sono_mj.confidence  # noqa: F401
-    except ImportError:
-        with pytest.raises(ConfigurationError, match="confidence"):
-            make(volumes, confidence=True)
-        return
-    env = make(volumes, confidence=True)
-    _, info = env.reset(seed=0)
-    assert 0.0 <= info["confidence"] <= 1.0
-    _, r, _, _, info2 = env.step(0)
-    assert info2["delta_c"] == pytest.approx(info2["confidence"] - info["confidence"])
+def test_confidence_term_is_the_change_of_the_roi_mean(volumes):
+    """info["confidence"] is c_t of the frame the agent sees (the ROI mean of its map, by
+    the other solver backend), delta_c its change, and the reward of a move is the reward
+    without the confidence term plus delta_c (same seed, same actions)."""
+    from sono_mj.confidence import ConfidenceMapSolver
+
+    with_c, without = make(volumes, confidence=True), make(volumes)
+    obs, info = with_c.reset(seed=0)
+    obs_plain, info_plain = without.reset(seed=0)
+    np.testing.assert_array_equal(obs, obs_plain)
+    assert info_plain["confidence"] is None
+    c_t = ConfidenceMapSolver(backend="superlu").roi_mean  # SciPy's solve, not the env's solver
+    prev = c_t(obs[-1])
+    assert 0.05 < prev < 0.95 and info["confidence"] == pytest.approx(prev, abs=1e-9)
+    moves_with_change = 0
+    for action in (0, 2, 4, 6, 8, 1, 3, 5):
+        obs, r, term, trunc, info = with_c.step(action)
+        _, r_plain, term_plain, _, info_plain = without.step(action)
+        now = c_t(obs[-1])
+        assert info["confidence"] == pytest.approx(now, abs=1e-9)
+        assert info["delta_c"] == pytest.approx(now - prev, abs=1e-9)
+        assert info["event"] == info_plain["event"] and term == term_plain
+        if info["event"] in ("move", "robot_failure"):
+            assert r - r_plain == pytest.approx(now - prev, abs=1e-9)
+            moves_with_change += abs(now - prev) > 1e-4
+        prev = now
+        if term or trunc:
+            break
+    assert moves_with_change >= 2
 
 
 def test_runs_on_the_real_plus_volume(plus_path):
