@@ -38,6 +38,7 @@ from eval.policy import EvalPolicy, load_checkpoint_policy, make_baseline, parse
 from sono_mj.exceptions import SonoMJError
 from sono_mj.imaging import IMAGE_SHAPE, sample_image
 from sono_mj.pose import ProbePose
+from sono_mj.seeding import derived_seed
 from sono_mj.volume import Volume
 
 ENV_ID = "SonoMJ/ProbeNav-v0"
@@ -67,8 +68,9 @@ class TestCase:
 
 
 def case_seed(seed: int, volume_index: int, case: int) -> int:
-    """Reset seed of case ``case`` on volume ``volume_index`` (independent streams)."""
-    return int(np.random.SeedSequence([int(seed), int(volume_index), int(case)]).generate_state(1)[0])
+    """Reset seed of case ``case`` on volume ``volume_index``: ``derived_seed(seed,
+    volume_index, case)`` (:mod:`sono_mj.seeding`, the project's one seed rule)."""
+    return derived_seed(seed, volume_index, case)
 
 
 def make_cases(num_volumes: int, cases_per_volume: int = 3, seed: int = 0) -> list[TestCase]:

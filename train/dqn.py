@@ -53,6 +53,7 @@ import torch
 import torch.nn.functional as F
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
+from sono_mj.seeding import derived_seed
 from train.checkpoint import atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from train.replay import ReplayMemory
 from train.schedules import epsilon_at, paper_lr_schedule
@@ -240,8 +241,10 @@ def make_vector_env(cfg: Config, mode: str = "train", num_envs: int | None = Non
 
 
 def episode_seed(purpose: int, seed: int, env_index: int, episode: int) -> int:
-    """Seed of episode ``episode`` of environment ``env_index`` (see the module docstring)."""
-    return int(np.random.SeedSequence([purpose, seed + env_index, episode]).generate_state(1)[0])
+    """Seed of episode ``episode`` of environment ``env_index``: ``derived_seed(purpose,
+    seed + env_index, episode)`` (:mod:`sono_mj.seeding`, the project's one seed rule;
+    see the module docstring)."""
+    return derived_seed(purpose, seed + env_index, episode)
 
 
 def _info_value(info: dict[str, Any], key: str, i: int, default: Any = None) -> Any:
