@@ -16,6 +16,12 @@ that sees only images can do, and its mistakes say which cue is missing:
   network knows the axis but not the direction, e.g. which way along the spine L3 lies;
 * the same figures per bin of the distance to the goal along the spine (``|dy|``).
 
+Three sets of states are scored: ``train_seen`` (the newest training states, which the
+network was trained on: how well it fits), ``train_heldout`` (fresh states of the same
+training volumes, never trained on: how well it generalises to new states of known scans)
+and ``test`` (states of the test volumes: new scans). ``train_heldout`` against ``test``
+separates memorised states from memorised scans.
+
 States come from episodes that mix the expert with random actions (``--expert-prob``),
 so they cover the poses a learning agent visits. ``--dagger-rounds K`` then runs DAgger
 (Ross et al., 2011): each round the current network drives (with ``--dagger-epsilon``
@@ -196,6 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--width", type=float, default=0.5, help="SonoNet-16 channel multiplier")
     parser.add_argument("--states", type=int, default=40_000, help="training states (expert/random mixture)")
     parser.add_argument("--test-states", type=int, default=8_000, help="states of the test volumes")
+    parser.add_argument("--heldout-states", type=int, default=3_000, help="fresh states of the training volumes, never trained on")
     parser.add_argument("--expert-prob", type=float, default=0.5, help="probability of the expert's action while collecting")
     parser.add_argument("--epochs", type=int, default=6)
     parser.add_argument("--lr", type=float, default=2e-3)
@@ -228,6 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     train_env, test_env = make("train", {"extra_patients": args.extra_patients, "extra_scans": args.extra_scans}), make("test")
     data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
+    heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
+    heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
     net = SonoNet16(4, NUM_ACTIONS, args.width)
     if args.init:
         blob = torch.load(args.init, map_location="cpu", weights_only=True)
@@ -244,13 +253,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                                   args.seed + round_, progress, args.augment)
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
-            "train": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
+            "train_seen": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
+            "train_heldout": action_metrics(predict(net, heldout["obs"]), heldout),
             "test": action_metrics(predict(net, test["obs"]), test),
             "seconds": time.perf_counter() - t0,
         }
         report["rounds"].append(entry)
-        print(f"round {round_}: {entry['training_states']} states; accuracy train {entry['train']['accuracy']:.3f} "
-              f"test {entry['test']['accuracy']:.3f}; near-optimal test {entry['test']['near_optimal']:.3f}; "
+        print(f"round {round_}: {entry['training_states']} states; accuracy seen {entry['train_seen']['accuracy']:.3f} "
+              f"held-out {entry['train_heldout']['accuracy']:.3f} "
+              f"test {entry['test']['accuracy']:.3f}; near-optimal held-out {entry['train_heldout']['near_optimal']:.3f} "
+              f"test {entry['test']['near_optimal']:.3f}; "
               f"opposite test {entry['test']['opposite']:.3f}", file=sys.stderr)
         (out / "supervised.json").write_text(json.dumps(report, indent=2))
     torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": list(shape), "frame_stack": 4},

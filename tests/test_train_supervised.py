@@ -1,0 +1,56 @@
+"""train.supervised: the per-state figures against hand-made scores, the states and labels
+it collects, and that the classifier fits what it is trained on."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import sono_mj  # noqa: F401
+from sono_mj.phantom import phantom_volumes
+from train.sononet import SonoNet16
+from train.supervised import action_metrics, collect_states, predict, train_classifier
+
+
+def test_action_metrics_match_hand_counts() -> None:
+    scores = np.full((4, 10), -1.0, np.float32)
+    scores[0, 2] = 1.0  # expert 2
+    scores[1, 4], scores[1, 6] = 1.0, 0.9  # expert 4, action 6 near-optimal
+    scores[2, 0], scores[2, 3] = 1.0, 0.5  # expert 0; 3 improves but is not near-optimal
+    scores[3, 8] = 1.0  # expert 8; 9 is its reverse
+    data = {"scores": scores, "expert": scores.argmax(1), "offset_mm": np.array([[0, 5, 0], [0, 20, 0], [0, 30, 0], [0, -60, 0]], np.float32)}
+    m = action_metrics(np.array([2, 6, 3, 9]), data)
+    assert m["accuracy"] == 0.25 and m["near_optimal"] == 0.5 and m["improving"] == 0.75 and m["opposite"] == 0.25
+    assert m["by_dy_mm"][">50"] == {"states": 1, "accuracy": 0.0, "near_optimal": 0.0, "improving": 0.0, "opposite": 1.0}
+    assert m["by_dy_mm"]["0-10"]["accuracy"] == 1.0
+
+
+@pytest.fixture(scope="module")
+def env() -> gym.Env:
+    return gym.make("SonoMJ/ProbeNav-v0", volumes=phantom_volumes(1, voxel_mm=2.0), image_shape=(32, 32), max_steps=20)
+
+
+def test_collected_states_carry_the_expert_label_and_depend_on_the_seed(env: gym.Env) -> None:
+    a = collect_states(env, 60, None, 0.5, seed=0, progress=False)
+    b = collect_states(env, 60, None, 0.5, seed=0, progress=False)
+    c = collect_states(env, 60, None, 0.5, seed=1, progress=False)
+    assert a["obs"].shape == (60, 4, 32, 32) and a["obs"].dtype == np.uint8
+    np.testing.assert_array_equal(a["expert"], a["scores"].argmax(1))
+    np.testing.assert_array_equal(a["obs"], b["obs"])  # reproducible
+    assert not np.array_equal(a["obs"], c["obs"])  # held-out states differ from the training ones
+    # the label is the expert of this very state: re-scoring the first state gives it
+    env.reset(seed=int(np.random.SeedSequence([3, 0, 0]).generate_state(1)[0]))
+    assert int(np.argmax(env.unwrapped.expert_scores())) == int(a["expert"][0])
+
+
+def test_classifier_fits_the_states_it_is_trained_on(env: gym.Env) -> None:
+    torch.manual_seed(0)
+    data = collect_states(env, 64, None, 0.5, seed=2, progress=False)
+    net = SonoNet16(4, 10, 0.25)
+    before = float(np.mean(predict(net, data["obs"]) == data["expert"]))
+    losses = train_classifier(net, data, epochs=40, lr=3e-3, batch_size=16, seed=0, progress=False)
+    after = float(np.mean(predict(net, data["obs"]) == data["expert"]))
+    assert losses[-1] < 0.5 * losses[0]
+    assert after >= 0.9 and after > before
