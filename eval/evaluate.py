@@ -199,14 +199,12 @@ class Evaluation:
 
 
 def data_source(env: gym.Env, volumes: Sequence[Any] | None = None) -> str:
-    """What the environment's data is: the synthetic cohort, the analytic phantom (the
-    env's fallback before the cohort exists) or volumes given by the caller."""
+    """What the environment's data is: the synthetic cohort, or volumes given by the
+    caller (the analytic phantom or files)."""
     base = env.unwrapped
     source = str(base.get_volume(0).metadata.get("source", "")) if base.num_volumes else ""
     if volumes is not None:
         return "analytic phantom" if source == "sono_mj.phantom" else "given volumes"
-    if source == "sono_mj.phantom":
-        return "analytic phantom (cohort not available)"
     return "synthetic cohort"
 
 

@@ -68,8 +68,8 @@ def configure_gl(backends: Sequence[str] = GL_BACKENDS) -> str | None:
 
 
 class ConfidenceSource:
-    """Confidence maps for the panel: :mod:`sono_mj.confidence` when importable, else
-    MONAI's ``UltrasoundConfidenceMap`` (the same algorithm), else none."""
+    """Confidence maps for the panel (:mod:`sono_mj.confidence`); ``enabled=False``: none.
+    A confidence module that cannot be imported is an error naming what to install."""
 
     def __init__(self, enabled: bool = True) -> None:
         self.kind = "none"
@@ -79,20 +79,14 @@ class ConfidenceSource:
             return
         try:
             from sono_mj.confidence import ConfidenceMapSolver
-
-            self._solver = ConfidenceMapSolver()
-            self.kind = "sono_mj.confidence"
-            return
-        except ImportError:
-            pass
-        try:
-            from monai.data import UltrasoundConfidenceMap
-
-            monai_map = UltrasoundConfidenceMap(alpha=2.0, beta=90.0, gamma=0.05, mode="B")
-            self._solver = lambda image: np.asarray(monai_map(np.asarray(image, dtype=np.float64)), dtype=np.float64)
-            self.kind = "monai"
-        except ImportError:
-            pass
+        except ImportError as err:
+            raise ImportError(
+                f"the confidence panel needs sono_mj.confidence, which cannot be imported: {err}. Install sono-mj "
+                f"with its dependencies (pip install -e . in the repository, which installs "
+                f"{err.name or 'the missing module'}), or render with --no-confidence"
+            ) from err
+        self._solver = ConfidenceMapSolver()
+        self.kind = "sono_mj.confidence"
 
     @property
     def available(self) -> bool:
@@ -157,7 +151,7 @@ def record_rollout(
         size: frame ``(width, height)``.
         scene: ``"auto"`` (the backend's MuJoCo view when it renders one, else matplotlib),
             ``"matplotlib"`` or ``"backend"``.
-        confidence: draw the confidence map (``sono_mj.confidence`` / MONAI).
+        confidence: draw the confidence map (:mod:`sono_mj.confidence`).
         keep_width: keep a copy of every frame at this width (None: keep none).
     """
     from tqdm.auto import tqdm

@@ -29,15 +29,18 @@ ENV_ID = "SonoMJ/ProbeNav-v0"
 
 def default_volumes(setting: str = "intra", split: str = "train", voxel_mm: float = 0.5, seed: int = 0,
                     extra_patients: int = 0, extra_scans: int = 0) -> list[Volume]:
-    """The built-in data: the synthetic cohort's split, or the analytic phantom when the
-    cohort module is not available; ``extra_patients`` fresh generated patients and
-    ``extra_scans`` further scans of each training subject join a training split."""
+    """The built-in data: the synthetic cohort's split; ``extra_patients`` fresh generated
+    patients and ``extra_scans`` further scans of each training subject join a training
+    split. A cohort that cannot be imported is an error naming what to install (never
+    another data set in its place: pass ``volumes`` for other data)."""
     try:
         from sono_mj.cohort import load_extra_patients, load_extra_scans, load_split
-    except ImportError:
-        from sono_mj.phantom import phantom_volumes
-
-        return phantom_volumes(2)
+    except ImportError as err:
+        raise ImportError(
+            f"the built-in cohort (sono_mj.cohort) cannot be imported: {err}. Install sono-mj with its "
+            f"dependencies (pip install -e . in the repository, which installs {err.name or 'the missing module'}), "
+            "or pass volumes=[...] files"
+        ) from err
     volumes = load_split(setting=setting, part=split, seed=seed, voxel_mm=voxel_mm)
     if (extra_patients or extra_scans) and split != "train":
         raise ConfigurationError(f"extra patients and extra scans are training data; split is {split!r}")
