@@ -103,9 +103,20 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
     half = train(toy_config(tmp_path / "half", **{**kw, "iterations": 30}))
     assert half["counters"]["train_steps"] == 30
     assert main(["--resume", "--run-dir", str(tmp_path / "half"), "--iterations", "60", "--no-progress"]) == 0
-    a, _ = load_checkpoint(latest_checkpoint(tmp_path / "full"))
+    a, replay_a = load_checkpoint(latest_checkpoint(tmp_path / "full"))
     b, replay_b = load_checkpoint(latest_checkpoint(tmp_path / "half"))
     assert a["counters"] == b["counters"] == full["counters"]
+    # the replay memory is checkpointed in chunks (only what each checkpoint added); the
+    # resumed run's memory, rebuilt from its chunks, is the uninterrupted run's
+    for run in ("full", "half"):
+        ckpts = tmp_path / run / "checkpoints"
+        assert sorted(p.name for p in (latest_checkpoint(tmp_path / run) / "replay").iterdir()) == ["meta.json"]
+        assert any((ckpts / "replay_chunks").glob("chunk_*.npz"))
+    for name in replay_a._ARRAYS:
+        np.testing.assert_array_equal(getattr(replay_a, name), getattr(replay_b, name), err_msg=name)
+    np.testing.assert_array_equal(replay_a.head, replay_b.head)
+    np.testing.assert_array_equal(replay_a.size, replay_b.size)
+    assert replay_a.rng.bit_generator.state == replay_b.rng.bit_generator.state
     assert a["counters"]["train_steps"] == 60
     for key, value in _weights(tmp_path / "full").items():
         torch.testing.assert_close(value, _weights(tmp_path / "half")[key], rtol=0, atol=0)
@@ -126,7 +137,7 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
              "--run-dir", str(killed)]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen([sys.executable, "-m", "train.dqn", *flags], env=env, stderr=subprocess.PIPE)
-    deadline = time.time() + 60
+    deadline = time.time() + 600  # a loaded machine takes long to import; SIGTERM only once the handler is in
     while latest_checkpoint(killed) is None and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)

@@ -140,3 +140,80 @@ def test_paper_capacity_fits_memory_budget() -> None:
     mem = ReplayMemory(capacity=100_000, frame_shape=(150, 150), frame_stack=4)
     assert mem.frames.nbytes == 2_250_000_000
     assert mem.nbytes < 2.5e9
+
+
+def _snapshot(mem: ReplayMemory) -> dict:
+    state = {name: getattr(mem, name).copy() for name in ReplayMemory._ARRAYS}
+    state.update(head=mem.head.copy(), size=mem.size.copy(), started=mem._started.copy(), rng=mem.rng.bit_generator.state)
+    return state
+
+
+def _assert_same(mem: ReplayMemory, snap: dict) -> None:
+    for name in ReplayMemory._ARRAYS:
+        np.testing.assert_array_equal(getattr(mem, name), snap[name], err_msg=name)
+    np.testing.assert_array_equal(mem.head, snap["head"])
+    np.testing.assert_array_equal(mem.size, snap["size"])
+    np.testing.assert_array_equal(mem._started, snap["started"])
+    assert mem.rng.bit_generator.state == snap["rng"]
+
+
+def _fill(mem: ReplayMemory, rng: np.random.Generator, steps: int) -> None:
+    """``steps`` transitions on every stream, random frames, episodes of 1..9 steps."""
+    for s in range(mem.num_streams):
+        left = steps
+        while left > 0:
+            mem.start_episode(s, np.repeat(rng.integers(0, 256, (1, H, W), dtype=np.uint8), K, axis=0))
+            n = min(left, int(rng.integers(1, 10)))
+            obs = np.zeros((K, H, W), np.uint8)
+            for t in range(n):
+                obs = np.concatenate([obs[1:], rng.integers(0, 256, (1, H, W), dtype=np.uint8)])
+                mem.add(s, int(rng.integers(10)), float(rng.normal()), t == n - 1, obs, int(rng.integers(-1, 10)))
+            left -= n
+
+
+def test_chunked_saves_write_only_new_slots_and_restore_exactly(tmp_path) -> None:
+    """Each save_chunks writes the slots written since the previous one (wrap-around
+    included); every manifest rebuilds the memory as it was then, bit for bit, samples
+    included; chunks that newer ones supersede are dropped and deleted; a memory saved
+    whole loads and its next chunk is the whole memory."""
+    from train.replay import remove_unreferenced_chunks
+
+    rng = np.random.default_rng(0)
+    mem = ReplayMemory(capacity=2 * 50, frame_shape=(H, W), frame_stack=K, num_streams=2, seed=3)
+    chunks = tmp_path / "chunks"
+    snaps, infos = [], []
+    # 30 transitions (+ episode starts) per stream, then 0 (nothing new), 25, 40 (wraps)
+    for i, steps in enumerate([30, 0, 25, 40, 60]):
+        _fill(mem, rng, steps)
+        written = mem._unsaved.copy()
+        mem.sample(4)  # moves the sampling generator, saved with the manifest
+        infos.append(mem.save_chunks(tmp_path / f"ck{i}", chunks))
+        snaps.append(_snapshot(mem))
+        assert infos[-1]["chunk_slots"] == int(written.sum())
+    assert infos[1] == {"chunk_bytes": 0, "chunk_slots": 0, "chunks": 1}  # no new slot, no chunk file
+    slots_written = [i["chunk_slots"] for i in infos]
+    assert slots_written[0] > 2 * 30 and slots_written[2] > 2 * 25 and slots_written[3] > 2 * 40
+    assert slots_written[4] == 2 * 50  # > 50 writes per stream: the whole ring, once
+    assert infos[2]["chunk_bytes"] < infos[4]["chunk_bytes"]
+    for i, snap in enumerate(snaps):
+        back = ReplayMemory.load(tmp_path / f"ck{i}")
+        _assert_same(back, snap)
+    # the newest checkpoint needs only the last chunk (it rewrote every slot)
+    assert infos[4]["chunks"] == 1
+    assert len(list(chunks.iterdir())) == 4
+    assert remove_unreferenced_chunks(chunks, [tmp_path / "ck4" / "meta.json"]) == 3
+    _assert_same(ReplayMemory.load(tmp_path / "ck4"), snaps[4])
+    with pytest.raises(FileNotFoundError, match="chunk"):
+        ReplayMemory.load(tmp_path / "ck3")
+    # samples after a load continue as they would have
+    b1 = ReplayMemory.load(tmp_path / "ck4").sample(16)
+    b2 = mem.sample(16)
+    np.testing.assert_array_equal(b1.obs, b2.obs)
+    np.testing.assert_array_equal(b1.rewards, b2.rewards)
+    # the whole-array layout still loads; its next chunk is the whole memory
+    mem.save(tmp_path / "whole")
+    old = ReplayMemory.load(tmp_path / "whole")
+    _assert_same(old, _snapshot(mem))
+    info = old.save_chunks(tmp_path / "ck5", chunks)
+    assert info["chunk_slots"] == 2 * 50 and info["chunks"] == 1
+    _assert_same(ReplayMemory.load(tmp_path / "ck5"), _snapshot(mem))

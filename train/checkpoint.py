@@ -2,11 +2,16 @@
 
 A checkpoint is a directory ``<run>/checkpoints/step_<n>/`` holding ``state.pt`` (network,
 target network, optimiser, counters, RNG states, environment bookkeeping: everything but
-the replay memory) and ``replay/`` (:meth:`train.replay.ReplayMemory.save`). It is written
-under a temporary name, fsynced and renamed into place with ``os.replace``; then the text
-file ``<run>/checkpoints/latest`` is replaced (again write-to-temporary + ``os.replace``) to
-name it. A run killed at any moment therefore leaves ``latest`` naming a complete
-checkpoint; older ones beyond ``keep`` are deleted only after the switch.
+the replay memory) and ``replay/meta.json``, the manifest of the replay memory. The
+memory itself is written in chunks (:meth:`train.replay.ReplayMemory.save_chunks`): each
+checkpoint adds one file under ``<run>/checkpoints/replay_chunks/`` with only the slots
+written since the previous checkpoint, and its manifest names the chunks that rebuild
+the memory exactly. It is written under a temporary name, fsynced and renamed into place
+with ``os.replace``; then the text file ``<run>/checkpoints/latest`` is replaced (again
+write-to-temporary + ``os.replace``) to name it. A run killed at any moment therefore
+leaves ``latest`` naming a complete checkpoint; older ones beyond ``keep`` are deleted
+only after the switch, and then the chunks no remaining checkpoint names. Checkpoints
+written before chunks (a whole ``replay/`` directory of ``.npy`` arrays) still load.
 """
 
 from __future__ import annotations
@@ -21,9 +26,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.replay import ReplayMemory
+from train.replay import ReplayMemory, remove_unreferenced_chunks
 
 LATEST = "latest"
+#: Directory (under ``<run>/checkpoints``) of the replay memory's chunk files.
+CHUNKS = "replay_chunks"
 
 
 def _fsync_dir(path: Path) -> None:
@@ -100,10 +107,7 @@ def save_checkpoint(run_dir: str | Path, name: str, state: dict, replay: ReplayM
         fh.flush()
         os.fsync(fh.fileno())
     if replay is not None:
-        replay.save(tmp / "replay")
-        for f in (tmp / "replay").iterdir():
-            with open(f, "rb") as fh:
-                os.fsync(fh.fileno())
+        replay.save_chunks(tmp / "replay", root / CHUNKS)  # fsyncs the chunk and the manifest
     _fsync_dir(tmp)
     if final.exists():  # same name written again (e.g. a resumed run ending at the same step)
         old = root / f".old-{name}-{os.getpid()}"
@@ -114,10 +118,12 @@ def save_checkpoint(run_dir: str | Path, name: str, state: dict, replay: ReplayM
         os.replace(tmp, final)
     _fsync_dir(root)
     atomic_write_bytes(root / LATEST, name.encode())
-    complete = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    complete = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and p.name != CHUNKS)
     for old in complete[:-keep] if keep > 0 else []:
         if old.name != name:
             shutil.rmtree(old, ignore_errors=True)
+    remaining = [p for p in root.iterdir() if p.is_dir() and p.name != CHUNKS]  # temporaries of other writers too
+    remove_unreferenced_chunks(root / CHUNKS, [p / "replay" / "meta.json" for p in remaining])
     return final
 
 

@@ -22,15 +22,42 @@ bootstraps from the final observation, which is what time-limit truncation calls
 
 Memory: ``capacity * H * W`` bytes of frames plus 11 bytes per slot; 100k slots at
 150 x 150 are 2.25 GB (2.10 GiB).
+
+Persistence in chunks (what checkpoints use, :meth:`ReplayMemory.save_chunks`): the slots
+written since the previous save -- per stream one circular run of slots ending at the
+write head, because :meth:`_write` is the only writer -- go into one new chunk file; a
+small manifest (``meta.json``: counters, sampling generator, the chunk files) names the
+chunks that rebuild the arrays. Replaying those chunks oldest first onto a fresh memory
+gives back every array bit for bit: the newest chunk holding a slot has its last write,
+and a slot in no chunk was never written (it keeps its initial value). A chunk all of
+whose slots newer chunks hold is no longer named. :meth:`save` / :meth:`load` of the
+whole arrays remain (``load`` reads both layouts).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
+
+
+#: Name of a chunk file written by :meth:`ReplayMemory.save_chunks`.
+CHUNK_NAME = re.compile(r"^chunk_(\d+)\.npz$")
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 @dataclass
@@ -93,6 +120,15 @@ class ReplayMemory:
         self.size = np.zeros(self.num_streams, dtype=np.int64)  # slots in memory (<= slots)
         self._started = np.zeros(self.num_streams, dtype=np.bool_)
         self.rng = np.random.Generator(np.random.PCG64(seed))
+        self._init_chunks()
+
+    def _init_chunks(self, unsaved: int = 0) -> None:
+        #: slots written per stream since the last :meth:`save_chunks` (<= slots): the run
+        #: ``head - unsaved .. head - 1`` (mod slots)
+        self._unsaved = np.full(self.num_streams, int(unsaved), dtype=np.int64)
+        #: the chunks that rebuild the last saved arrays, oldest first: (file name, segments)
+        #: with segments ``(n, 3)`` rows ``(stream, first slot, count)``
+        self._chunks: list[tuple[str, np.ndarray]] = []
 
     # ------------------------------------------------------------------ writing
     def _write(self, stream: int, frame: np.ndarray, back: int, action: int, reward: float, terminated: bool, has_t: bool,
@@ -107,6 +143,7 @@ class ReplayMemory:
         self.has_transition[stream, j] = has_t
         self.head[stream] = (j + 1) % self.slots
         self.size[stream] = min(self.size[stream] + 1, self.slots)
+        self._unsaved[stream] = min(self._unsaved[stream] + 1, self.slots)
 
     def start_episode(self, stream: int, obs: np.ndarray) -> None:
         """Store the first observation ``obs`` (``(k, H, W)`` uint8) of an episode."""
@@ -267,11 +304,86 @@ class ReplayMemory:
             np.save(directory / f"{name}.npy", getattr(self, name), allow_pickle=False)
         (directory / "meta.json").write_text(json.dumps(self.state_dict()))
 
+    def _unsaved_segments(self) -> np.ndarray:
+        """``(n, 3)`` rows ``(stream, first slot, count)``: the slots written since the last
+        :meth:`save_chunks`, as at most two contiguous runs per stream."""
+        rows = []
+        for s in range(self.num_streams):
+            n = int(self._unsaved[s])
+            if n == 0:
+                continue
+            first = (int(self.head[s]) - n) % self.slots
+            if first + n <= self.slots:
+                rows.append((s, first, n))
+            else:
+                rows += [(s, first, self.slots - first), (s, 0, first + n - self.slots)]
+        return np.asarray(rows, dtype=np.int64).reshape(-1, 3)
+
+    def _covered(self, segments: np.ndarray) -> np.ndarray:
+        mask = np.zeros((self.num_streams, self.slots), dtype=np.bool_)
+        for s, first, n in segments:
+            mask[s, first : first + n] = True
+        return mask
+
+    def _needed_chunks(self, chunks: list[tuple[str, np.ndarray]]) -> list[tuple[str, np.ndarray]]:
+        """The chunks, oldest first, that still hold a slot no newer chunk holds."""
+        covered = np.zeros((self.num_streams, self.slots), dtype=np.bool_)
+        keep = []
+        for name, segments in reversed(chunks):
+            mask = self._covered(segments)
+            if (mask & ~covered).any():
+                keep.append((name, segments))
+                covered |= mask
+        return keep[::-1]
+
+    def save_chunks(self, directory: str | Path, chunk_dir: str | Path) -> dict[str, int]:
+        """Write the slots written since the last call (or since the memory was made or
+        loaded) as a new chunk file ``chunk_<n>.npz`` in ``chunk_dir``, and the manifest
+        ``meta.json`` (counters, sampling generator, chunk files oldest first, ``chunk_dir``
+        relative to ``directory``) into ``directory``. Both are fsynced; the chunk is
+        written under a temporary name and renamed. Returns ``{"chunk_bytes",
+        "chunk_slots", "chunks"}`` (size and slots of the new chunk, chunks named)."""
+        directory, chunk_dir = Path(directory), Path(chunk_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+        segments = self._unsaved_segments()
+        chunks = list(self._chunks)
+        chunk_bytes = 0
+        if len(segments):
+            taken = [int(m.group(1)) for m in (CHUNK_NAME.match(p.name) for p in chunk_dir.iterdir()) if m]
+            name = f"chunk_{max(taken, default=-1) + 1:06d}.npz"
+            arrays = {"segments": segments}
+            for k, (s, first, n) in enumerate(segments):
+                for field in self._ARRAYS:  # contiguous views: nothing is copied
+                    arrays[f"{field}.{k}"] = getattr(self, field)[s, first : first + n]
+            tmp = chunk_dir / f".{name}.tmp-{os.getpid()}"
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, chunk_dir / name)
+            _fsync(chunk_dir)
+            chunk_bytes = (chunk_dir / name).stat().st_size
+            chunks.append((name, segments))
+        chunks = self._needed_chunks(chunks)
+        meta = {**self.state_dict(), "chunk_dir": os.path.relpath(chunk_dir, directory), "chunks": [n for n, _ in chunks]}
+        with open(directory / "meta.json", "w") as fh:
+            fh.write(json.dumps(meta))
+            fh.flush()
+            os.fsync(fh.fileno())
+        self._chunks = chunks
+        self._unsaved[:] = 0
+        return {"chunk_bytes": int(chunk_bytes), "chunk_slots": int(segments[:, 2].sum()) if len(segments) else 0,
+                "chunks": len(chunks)}
+
     @classmethod
     def load(cls, directory: str | Path) -> "ReplayMemory":
-        """Inverse of :meth:`save`."""
+        """Inverse of :meth:`save` and of :meth:`save_chunks` (``directory`` holds the
+        manifest ``meta.json``)."""
         directory = Path(directory)
         meta = json.loads((directory / "meta.json").read_text())
+        if "chunks" in meta:
+            return cls._load_chunks(directory, meta)
         mem = cls.__new__(cls)
         mem.capacity = int(meta["capacity"])
         mem.frame_shape = tuple(meta["frame_shape"])  # type: ignore[assignment]
@@ -284,9 +396,61 @@ class ReplayMemory:
                 mem.expert_actions = np.full(mem.actions.shape, -1, dtype=np.int16)
                 continue
             setattr(mem, name, np.load(path, allow_pickle=False))
-        mem.head = np.asarray(meta["head"], dtype=np.int64)
-        mem.size = np.asarray(meta["size"], dtype=np.int64)
-        mem._started = np.asarray(meta["started"], dtype=np.bool_)
-        mem.rng = np.random.Generator(np.random.PCG64())
-        mem.rng.bit_generator.state = meta["rng"]
+        mem._set_counters(meta)
+        mem._init_chunks(unsaved=mem.slots)  # the next chunk holds the whole memory
         return mem
+
+    def _set_counters(self, meta: dict) -> None:
+        self.head = np.asarray(meta["head"], dtype=np.int64)
+        self.size = np.asarray(meta["size"], dtype=np.int64)
+        self._started = np.asarray(meta["started"], dtype=np.bool_)
+        self.rng = np.random.Generator(np.random.PCG64())
+        self.rng.bit_generator.state = meta["rng"]
+
+    @classmethod
+    def _load_chunks(cls, directory: Path, meta: dict) -> "ReplayMemory":
+        mem = cls(int(meta["capacity"]), tuple(meta["frame_shape"]), int(meta["frame_stack"]), int(meta["num_streams"]))
+        chunk_dir = directory / meta["chunk_dir"]
+        for name in meta["chunks"]:
+            path = chunk_dir / name
+            if not path.exists():
+                raise FileNotFoundError(f"{directory / 'meta.json'}: replay chunk {path} is missing")
+            with np.load(path, allow_pickle=False) as chunk:
+                segments = chunk["segments"]
+                for k, (s, first, n) in enumerate(segments):
+                    for field in cls._ARRAYS:
+                        getattr(mem, field)[s, first : first + n] = chunk[f"{field}.{k}"]
+                mem._chunks.append((name, segments))
+        mem._set_counters(meta)
+        return mem
+
+
+def referenced_chunks(manifests: Iterable[str | Path]) -> set[Path]:
+    """The chunk files the manifests (``meta.json`` files of :meth:`ReplayMemory.save_chunks`)
+    name, resolved."""
+    names: set[Path] = set()
+    for manifest in manifests:
+        manifest = Path(manifest)
+        try:
+            meta = json.loads(manifest.read_text())
+        except (OSError, ValueError):
+            continue
+        for name in meta.get("chunks", ()):
+            names.add((manifest.parent / meta["chunk_dir"] / name).resolve())
+    return names
+
+
+def remove_unreferenced_chunks(chunk_dir: str | Path, manifests: Iterable[str | Path]) -> int:
+    """Delete the chunk files (and stale temporary files) in ``chunk_dir`` that none of
+    ``manifests`` names; returns how many were deleted."""
+    chunk_dir = Path(chunk_dir)
+    if not chunk_dir.is_dir():
+        return 0
+    keep = referenced_chunks(manifests)
+    removed = 0
+    for path in chunk_dir.iterdir():
+        stale_tmp = path.name.startswith(".chunk_") and f".tmp-{os.getpid()}" not in path.name
+        if (CHUNK_NAME.match(path.name) and path.resolve() not in keep) or stale_tmp:
+            path.unlink(missing_ok=True)
+            removed += 1
+    return removed
