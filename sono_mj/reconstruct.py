@@ -351,7 +351,7 @@ def reconstruct(
         from tqdm import tqdm
 
         iterator = tqdm(frames, desc=f"reconstruct ({method})", unit="frame", file=sys.stderr)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for n in iterator:
         affine = grid.index_from_frame(matrices[n])
         image = sequence.images[n]
@@ -361,7 +361,7 @@ def reconstruct(
             _paste_nearest(image, rect, affine, vsum, wsum)
         else:
             _paste_linear(image, rect, affine, vsum, wsum)
-    paste_s = time.perf_counter() - t0
+    paste_s, paste_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     mean = np.divide(vsum, wsum, out=np.zeros_like(vsum), where=wsum > 0)
     if np.issubdtype(sequence.images.dtype, np.integer):
         info = np.iinfo(sequence.images.dtype)
@@ -393,6 +393,7 @@ def reconstruct(
         "weighted_fraction": float((wsum > 0).mean()),
         "nonzero_fraction": float((data > 0).mean()),
         "paste_s": paste_s,
+        "paste_cpu_s": paste_cpu_s,
         "fill_s": fill_s,
     }
     if method == "sdw":

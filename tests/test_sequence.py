@@ -250,6 +250,8 @@ def test_calibration_must_be_a_finite_invertible_affine_map(tmp_path, matrix, me
     ('<VolumeReconstruction OutputSpacing="1 1 1" FillHoles="ON"/>', 'FillHoles="ON" needs a <HoleFilling> element'),
     ('<VolumeReconstruction OutputSpacing="1 1 1" FillHoles="ON"><HoleFilling><HoleFillingElement Type="GAUSSIAN"/></HoleFilling></VolumeReconstruction>', "HoleFillingElement Type 'GAUSSIAN' is not supported"),
     ('<VolumeReconstruction OutputSpacing="1 1 1" OutputExtent="0 10 5 2 0 3"/>', "attribute 'OutputExtent' must list min <= max"),
+    ('<VolumeReconstruction OutputSpacing="1 1 1" SkipInterval="2"/>', "attribute 'SkipInterval' = 2 is not supported"),
+    ('<VolumeReconstruction OutputSpacing="1 1 1" PixelRejectionThreshold="5"/>', "attribute 'PixelRejectionThreshold' is not supported"),
 ])
 def test_bad_reconstruction_parameters(tmp_path, recon, message):
     with pytest.raises(SequenceError, match=r"d\.xml: VolumeReconstruction: " + message):

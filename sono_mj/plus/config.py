@@ -19,8 +19,9 @@ ImageCoordinateFrame     the frames' pixel frame                             Ima
 ReferenceCoordinateFrame the output frame                                    Reference
 =======================  ==================================================  ==========
 
-Only ``STICK`` hole-filling elements (``StickLengthLimit``, ``NumberOfSticksToUse``) and no
-fan clipping (``FanAnglesDeg``) are implemented; a configuration asking for anything else
+Only ``STICK`` hole-filling elements (``StickLengthLimit``, ``NumberOfSticksToUse``), no
+fan clipping (``FanAnglesDeg``), no ``SkipInterval`` > 1 and no ``PixelRejectionThreshold``
+are implemented; a configuration asking for anything else
 is refused with the attribute named, rather than reconstructed differently.
 """
 
@@ -106,6 +107,11 @@ def _reconstruction(element: ET.Element, where: str) -> ReconstructionConfig:
     fan = _numbers(element, "FanAnglesDeg", 2, float, where) or _numbers(element, "FanAngles", 2, float, where)
     if fan is not None and any(fan):
         raise SequenceError(f"{where}: attribute 'FanAnglesDeg' (fan clipping) is not supported; scan-convert to a rectangular image")
+    skip = _numbers(element, "SkipInterval", 1, int, where)
+    if skip is not None and skip[0] > 1:
+        raise SequenceError(f"{where}: attribute 'SkipInterval' = {skip[0]} is not supported (every valid frame is used)")
+    if element.get("PixelRejectionThreshold") is not None:
+        raise SequenceError(f"{where}: attribute 'PixelRejectionThreshold' is not supported")
     compounding = _choice(element, "CompoundingMode", {"MEAN": "mean"}, "mean", where)
     fill = _choice(element, "FillHoles", {"ON": "on", "OFF": "off"}, "off", where) == "on"
     elements: list[StickFilling] = []
