@@ -195,6 +195,19 @@ def test_ssim_is_measured_on_150_by_150_images_whatever_the_observation(volumes)
     env.close()
 
 
+def test_a_file_that_is_not_a_trained_network_is_refused(tmp_path):
+    """One loader, one format: no guessing among key names; the error names the file."""
+    torch = pytest.importorskip("torch")
+    from eval.policy import load_checkpoint_policy
+    from sono_mj.exceptions import ConfigurationError
+
+    torch.save({"model": {"w": torch.zeros(1)}}, tmp_path / "other.pt")
+    with pytest.raises(ConfigurationError, match=r"other\.pt.*missing net_config, state_dict"):
+        load_checkpoint_policy(tmp_path / "other.pt")
+    with pytest.raises(FileNotFoundError, match="no q_network.pt and no checkpoints/latest"):
+        load_checkpoint_policy(tmp_path)
+
+
 def test_checkpoint_spec_parsing(tmp_path):
     assert parse_checkpoint_spec("w/ conf=runs/a") == ("w/ conf", "runs/a")
     assert parse_checkpoint_spec("runs/a") == (None, "runs/a")

@@ -12,11 +12,16 @@ write-to-temporary + ``os.replace``) to name it. A run killed at any moment ther
 leaves ``latest`` naming a complete checkpoint; older ones beyond ``keep`` are deleted
 only after the switch, and then the chunks no remaining checkpoint names. Checkpoints
 written before chunks (a whole ``replay/`` directory of ``.npy`` arrays) still load.
+
+The trained network of a run, ``<run>/q_network.pt``, and the networks inside checkpoints
+are read by one loader, :func:`load_trained_network` (the trainer, the evaluation and the
+renderer use it).
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import random
 import shutil
@@ -26,7 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from sono_mj.exceptions import ConfigurationError
 from train.replay import ReplayMemory, remove_unreferenced_chunks
+from train.sononet import SonoNet16
 
 LATEST = "latest"
 #: Directory (under ``<run>/checkpoints``) of the replay memory's chunk files.
@@ -148,3 +155,63 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     state = torch.load(path / "state.pt", map_location=map_location, weights_only=False)
     replay = ReplayMemory.load(path / "replay") if (path / "replay").exists() else None
     return state, replay
+
+
+#: The network file of a finished run (train.dqn, train.supervised):
+#: ``{"net_config", "state_dict", "image_shape", "frame_stack"}``.
+NETWORK_FILE = "q_network.pt"
+
+
+def _require(blob: Any, keys: tuple[str, ...], where: Path) -> None:
+    missing = [k for k in keys if not isinstance(blob, dict) or k not in blob]
+    if missing:
+        raise ConfigurationError(f"{where}: not a sono-mj network or checkpoint file (missing {', '.join(missing)})")
+
+
+def load_trained_network(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[SonoNet16, dict[str, Any]]:
+    """The Q-network of a run and the settings it was trained with: the one loader of the
+    one format that train.dqn and train.supervised write.
+
+    ``path``: a run directory (its ``q_network.pt``, else its ``checkpoints/latest``), a
+    ``q_network.pt`` file (keys ``net_config``, ``state_dict``, ``image_shape``,
+    ``frame_stack``), or a checkpoint directory / its ``state.pt`` (keys ``net_config``,
+    ``q_net``, ``config``). Returns the network in eval mode and ``settings``: the run's
+    configuration (the run's ``config.json`` beside a ``q_network.pt``, a checkpoint's
+    own ``config``) with ``image_shape`` (a tuple) and ``frame_stack`` where known.
+    Anything else is a :class:`~sono_mj.exceptions.ConfigurationError` naming the file.
+    """
+    path = Path(path)
+    if path.is_file() and path.name == "state.pt":
+        path = path.parent
+    if path.is_dir() and not (path / "state.pt").exists():
+        if (path / NETWORK_FILE).exists():
+            path = path / NETWORK_FILE
+        else:
+            ckpt = latest_checkpoint(path)
+            if ckpt is None:
+                raise FileNotFoundError(f"{path}: no {NETWORK_FILE} and no checkpoints/latest")
+            path = ckpt
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such network file or checkpoint")
+    if path.is_dir():
+        where = path / "state.pt"
+        state = torch.load(where, map_location=map_location, weights_only=False)
+        _require(state, ("net_config", "q_net"), where)
+        net_config, weights, settings = state["net_config"], state["q_net"], dict(state.get("config") or {})
+    else:
+        where = path
+        blob = torch.load(where, map_location=map_location, weights_only=True)
+        _require(blob, ("net_config", "state_dict"), where)
+        net_config, weights = blob["net_config"], blob["state_dict"]
+        run_config = where.parent / "config.json"
+        settings = json.loads(run_config.read_text()) if run_config.is_file() else {}
+        settings.update({k: blob[k] for k in ("image_shape", "frame_stack") if k in blob})
+    network = SonoNet16(**net_config)
+    try:
+        network.load_state_dict(weights)
+    except RuntimeError as err:
+        raise ConfigurationError(f"{where}: the weights do not fit SonoNet16({net_config}): {err}") from err
+    if settings.get("image_shape") is not None:
+        settings["image_shape"] = tuple(int(n) for n in settings["image_shape"])
+    settings.setdefault("frame_stack", network.in_channels)
+    return network.eval(), settings

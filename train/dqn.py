@@ -54,7 +54,8 @@ import torch.nn.functional as F
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
 from sono_mj.seeding import derived_seed
-from train.checkpoint import atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from train.checkpoint import (atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, load_trained_network, rng_state,
+                              save_checkpoint, set_rng_state)
 from train.replay import ReplayMemory
 from train.schedules import epsilon_at, paper_lr_schedule
 from train.sononet import SonoNet16, count_parameters
@@ -507,24 +508,9 @@ def epsilon_greedy(policy: GreedyQPolicy, obs: np.ndarray, epsilon: float, rng: 
 
 
 def load_q_network(path: str | Path, map_location: str | torch.device = "cpu") -> SonoNet16:
-    """The trained Q-network from a run directory, its ``q_network.pt`` or a checkpoint directory."""
-    path = Path(path)
-    if path.is_dir() and (path / "q_network.pt").exists():
-        path = path / "q_network.pt"
-    elif path.is_dir() and (path / "state.pt").exists():
-        state, _ = load_checkpoint(path, map_location)
-        net = SonoNet16(**state["net_config"])
-        net.load_state_dict(state["q_net"])
-        return net.eval()
-    elif path.is_dir():
-        ckpt = latest_checkpoint(path)
-        if ckpt is None:
-            raise FileNotFoundError(f"{path}: no q_network.pt and no checkpoint")
-        return load_q_network(ckpt, map_location)
-    blob = torch.load(path, map_location=map_location, weights_only=True)
-    net = SonoNet16(**blob["net_config"])
-    net.load_state_dict(blob["state_dict"])
-    return net.eval()
+    """The trained Q-network from a run directory, its ``q_network.pt`` or a checkpoint
+    directory, through :func:`train.checkpoint.load_trained_network` (the one loader)."""
+    return load_trained_network(path, map_location)[0]
 
 
 # ====================================================================== evaluation
