@@ -1,0 +1,284 @@
+"""The robot's acquisition sweep: a tracked recording of a ground-truth volume.
+
+``python -m sono_mj.acquire VOLUME --out DIR [--robot iiwa|iiwa-kinematic|none]
+[--passes 3] [--pass-spacing-mm 30] [--speed-mm-s 10] [--rate-hz 20]
+[--noise-mm 0] [--noise-deg 0] [--latency-ms 0] [--method sdw|plus]`` sweeps the probe
+along the spine (world +y) over ``VOLUME`` (any file ``load_volume`` reads, e.g. a cohort
+volume), in parallel passes across the lumbar region, records the image at every
+achieved pose with the robot's forward kinematics as tracking, writes the recording as a
+PLUS sequence with its device set, reconstructs it (:mod:`sono_mj.reconstruct`) and
+compares the result with the ground truth (see ``docs/reconstruction.md``).
+
+Defaults and why: 10 mm/s at 20 frames/s (0.5 mm between frames, the volumes' voxel);
+the image plane across the sweep (the probe's array along world x, as the paper's
+sweeps along the spine); passes 30 mm apart, centred on the volume's midline, so that
+three 80 mm wide images overlap by 50 mm; the paper's impedance (2000 N/m in the skin
+plane, 50 N/m along the probe, 5 N pressing) for the iiwa scene, whatever the
+environment uses; the linear probe (an affine ``ImageToProbe``), 320 x 320 pixels
+(0.25 mm, finer than the voxels).
+
+The robot is driven only through the backend's public interface (``load``, ``reset``,
+``move``, ``close``): each frame's command is the next point of the pass on the skin,
+oriented along the skin normal; the recorded pose is the ``achieved`` pose the backend
+reports after the move (forward kinematics of the settled arm). So the sweep is
+stop-and-go at the frame spacing rather than a continuous 10 mm/s motion; the speed sets
+the frame spacing and the timestamps. Optional tracking errors are added to the
+recorded pose only (the image is sampled at the true pose): Gaussian position noise
+(``noise_mm`` standard deviation per axis), a random rotation (rotation vector with
+``noise_deg`` standard deviation per axis), and a latency (the pose recorded with frame
+``k`` is the true pose ``latency`` earlier, positions interpolated linearly).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+from scipy.spatial.transform import Rotation
+
+from sono_mj.exceptions import ConfigurationError
+from sono_mj.imaging import LinearProbe, sample_image
+from sono_mj.plus import read_device_set, read_sequence, write_sequence
+from sono_mj.pose import ProbePose
+from sono_mj.surface import SurfaceMap, extract_surface
+from sono_mj.volume import Volume, load_volume
+
+#: The paper's impedance: stiffness in the skin plane and along the probe (N/m), pressing force (N).
+PAPER_IMPEDANCE = {"k_tangential": 2000.0, "k_normal": 50.0, "press_force": 5.0}
+#: Gray value from which a ground-truth voxel counts as bone echo (the cohort's bone is 55 x brighter than tissue).
+BONE_GRAY = 200
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """Where and how fast the probe sweeps (mm, s)."""
+
+    speed_mm_s: float = 10.0
+    rate_hz: float = 20.0
+    passes: int = 3
+    pass_spacing_mm: float = 30.0
+    margin_mm: float = 10.0
+    noise_mm: float = 0.0
+    noise_deg: float = 0.0
+    latency_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.speed_mm_s > 0 and self.rate_hz > 0 and self.passes >= 1 and self.pass_spacing_mm >= 0 and self.margin_mm >= 0):
+            raise ConfigurationError(f"sweep needs speed, rate > 0, passes >= 1, spacing and margin >= 0, got {self}")
+        if self.noise_mm < 0 or self.noise_deg < 0 or self.latency_ms < 0:
+            raise ConfigurationError(f"tracking noise and latency must be >= 0, got {self.noise_mm} mm, {self.noise_deg} deg, {self.latency_ms} ms")
+
+    @property
+    def step_mm(self) -> float:
+        return self.speed_mm_s / self.rate_hz
+
+
+def skin_pose(surface: SurfaceMap, x: float, y: float) -> ProbePose:
+    """Probe on the skin at world (x, y): beam along the inward normal, array along world x."""
+    z_axis = -surface.normal(x, y)
+    y_axis = np.array([1.0, 0.0, 0.0]) - z_axis[0] * z_axis
+    y_axis /= np.linalg.norm(y_axis)
+    x_axis = np.cross(y_axis, z_axis)
+    return ProbePose(np.array([x, y, float(surface.height(x, y))]), np.column_stack([x_axis, y_axis, z_axis]))
+
+
+def plan_passes(volume: Volume, plan: SweepPlan) -> list[tuple[float, np.ndarray]]:
+    """``(x, ys)`` of each pass (m): along +y inside the volume less the margin, passes centred on its midline."""
+    lo, hi = volume.lower * 1e3 + plan.margin_mm, volume.upper * 1e3 - plan.margin_mm
+    if hi[1] <= lo[1]:
+        raise ConfigurationError(f"{volume.name}: the volume is shorter along y than twice the margin {plan.margin_mm} mm")
+    ys = np.arange(lo[1], hi[1] + 1e-9, plan.step_mm) * 1e-3
+    centre = 0.5 * (volume.lower[0] + volume.upper[0]) * 1e3
+    xs = centre + (np.arange(plan.passes) - (plan.passes - 1) / 2) * plan.pass_spacing_mm
+    return [(float(x) * 1e-3, ys) for x in xs]
+
+
+def image_to_probe_mm(probe: LinearProbe) -> np.ndarray:
+    """PLUS ``ImageToProbe`` (mm per pixel): pixel (col i, row j) -> probe (0, y_P, z_P) of ``probe.plane_points``."""
+    rows, cols = probe.shape
+    sy, sz = probe.width / cols * 1e3, probe.depth / rows * 1e3
+    return np.array([[0.0, 0.0, 1.0, 0.0], [sy, 0.0, 0.0, 0.5 * sy - probe.width * 500.0], [0.0, sz, 0.0, 0.5 * sz], [0, 0, 0, 1.0]])
+
+
+@dataclass
+class Acquisition:
+    """A recorded sweep: frames, true and tracked probe poses (4 x 4, m), per-frame info."""
+
+    images: np.ndarray
+    true_poses: np.ndarray
+    tracked_poses: np.ndarray
+    timestamps: np.ndarray
+    pass_index: np.ndarray
+    move_ok: np.ndarray
+    probe: LinearProbe
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _tracking_errors(true_poses: np.ndarray, timestamps: np.ndarray, pass_index: np.ndarray, plan: SweepPlan, rng: np.random.Generator) -> np.ndarray:
+    tracked = true_poses.copy()
+    if plan.latency_ms > 0:
+        for p in np.unique(pass_index):
+            k = np.flatnonzero(pass_index == p)
+            t = timestamps[k] - plan.latency_ms * 1e-3
+            for axis in range(3):
+                tracked[k, axis, 3] = np.interp(t, timestamps[k], true_poses[k, axis, 3])
+    if plan.noise_mm > 0:
+        tracked[:, :3, 3] += rng.normal(scale=plan.noise_mm * 1e-3, size=(len(tracked), 3))
+    if plan.noise_deg > 0:
+        turn = Rotation.from_rotvec(np.deg2rad(rng.normal(scale=plan.noise_deg, size=(len(tracked), 3)))).as_matrix()
+        tracked[:, :3, :3] = np.matmul(turn, tracked[:, :3, :3])
+    return tracked
+
+
+def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: LinearProbe | None = None, seed: int = 0, progress: bool = False) -> Acquisition:
+    """Sweep ``backend``'s probe over ``volume`` (the ground truth) and record every frame.
+
+    Each pass starts with ``backend.reset`` at its first point; every further frame is a
+    ``backend.move`` to the next point. A move the robot refuses leaves the probe where it
+    was: that frame is recorded at the pose reached (``move_ok`` False, counted).
+    """
+    probe = probe or LinearProbe(shape=(320, 320))
+    surface = extract_surface(volume)
+    backend.load(volume, surface)
+    rng = np.random.default_rng(seed)
+    images, poses, stamps, passes, ok, forces = [], [], [], [], [], []
+    todo = plan_passes(volume, plan)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(len(ys) for _, ys in todo), desc="acquire", unit="frame", file=sys.stderr)
+    for p, (x, ys) in enumerate(todo):
+        for k, y in enumerate(ys):
+            command = skin_pose(surface, x, float(y))
+            result = backend.reset(command, rng) if k == 0 else backend.move(command)
+            images.append(sample_image(volume, result.achieved, probe))
+            poses.append(result.achieved.matrix)
+            stamps.append(p * 1000.0 + k / plan.rate_hz)
+            passes.append(p)
+            ok.append(result.status == "ok")
+            force = result.info.get("contact_force")
+            forces.append(float(force) if np.isscalar(force) else np.nan)
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    true_poses, timestamps, pass_index = np.array(poses), np.array(stamps), np.array(passes)
+    tracked = _tracking_errors(true_poses, timestamps, pass_index, plan, rng)
+    info = {"plan": asdict(plan), "robot": getattr(backend, "name", "?"), "moves_refused": int(len(ok) - sum(ok))}
+    if np.isfinite(forces).any():
+        info["contact_force_n"] = {"median": float(np.nanmedian(forces)), "min": float(np.nanmin(forces)), "max": float(np.nanmax(forces))}
+    return Acquisition(np.array(images), true_poses, tracked, timestamps, pass_index, np.array(ok), probe, info)
+
+
+def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float) -> tuple[Path, Path]:
+    """The recording as PLUS files: ``sweep.igs.mha`` (per-frame ``ProbeToReference``, mm) and ``sweep_config.xml``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    to_mm = acq.tracked_poses.copy()
+    to_mm[:, :3, 3] *= 1e3
+    sequence = write_sequence(folder / "sweep.igs.mha", acq.images, {"ProbeToReference": to_mm}, timestamps=acq.timestamps)
+    matrix = " ".join(f"{v:.9g}" for v in image_to_probe_mm(acq.probe).reshape(-1))
+    config = folder / "sweep_config.xml"
+    config.write_text(
+        '<PlusConfiguration version="2.1">\n  <CoordinateDefinitions>\n'
+        f'    <Transform From="Image" To="Probe" Matrix="{matrix}"/>\n  </CoordinateDefinitions>\n'
+        f'  <VolumeReconstruction OutputSpacing="{spacing_mm} {spacing_mm} {spacing_mm}" Interpolation="LINEAR"\n'
+        '    CompoundingMode="MEAN" FillHoles="ON" ReferenceCoordinateFrame="Reference" ImageCoordinateFrame="Image">\n'
+        '    <HoleFilling><HoleFillingElement Type="STICK" StickLengthLimit="9" NumberOfSticksToUse="1"/></HoleFilling>\n'
+        "  </VolumeReconstruction>\n</PlusConfiguration>\n"
+    )
+    return sequence, config
+
+
+def first_bone_depth(data: np.ndarray, spacing_z: float, threshold: float = BONE_GRAY) -> np.ndarray:
+    """Per (x, y) column, the height (m above voxel 0) of the first voxel >= ``threshold`` going down; NaN if none."""
+    bone = data >= threshold
+    has = bone.any(axis=2)
+    top = data.shape[2] - 1 - np.argmax(bone[:, :, ::-1], axis=2)
+    return np.where(has, top * spacing_z, np.nan)
+
+
+def compare(reconstructed: Volume, truth: Volume) -> dict[str, float]:
+    """Agreement of a reconstruction with the ground truth where it is covered.
+
+    The truth is sampled (trilinear) at the reconstruction's voxel centres (both in the
+    world frame); NCC over the voxels both fill (non-zero); the bone surface is the first
+    voxel >= :data:`BONE_GRAY` down each column, compared where both have one.
+    """
+    idx = np.stack(np.indices(reconstructed.shape), axis=0).reshape(3, -1).astype(float)
+    world = reconstructed.origin[:, None] + idx * reconstructed.spacing[:, None]
+    coords = (world - truth.origin[:, None]) / truth.spacing[:, None]
+    expected = map_coordinates(truth.data.astype(np.float32), coords, order=1, cval=0.0).reshape(reconstructed.shape)
+    ours = reconstructed.data.astype(np.float32)
+    both = (ours > 0) & (expected > 0)
+    a, b = ours[both] - ours[both].mean(), expected[both] - expected[both].mean()
+    ncc = float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum())) if both.any() else float("nan")
+    dz = reconstructed.spacing[2]
+    h_ours = first_bone_depth(np.where(both, ours, 0), dz)
+    h_truth = first_bone_depth(np.where(both, expected, 0), dz)
+    diff = np.abs(h_ours - h_truth)[np.isfinite(h_ours) & np.isfinite(h_truth)] * 1e3
+    return {
+        "ncc": ncc,
+        "covered_fraction_of_truth": float(both.sum() * np.prod(reconstructed.spacing) / max(1e-12, (truth.data > 0).sum() * np.prod(truth.spacing))),
+        "mean_abs_gray_diff": float(np.abs(ours[both] - expected[both]).mean()) if both.any() else float("nan"),
+        "bone_columns": int(diff.size),
+        "bone_surface_median_mm": float(np.median(diff)) if diff.size else float("nan"),
+        "bone_surface_within_1mm": float((diff <= 1.0).mean()) if diff.size else float("nan"),
+    }
+
+
+def make_robot(robot: str, stiffness: tuple[float, float] | None = None) -> Any:
+    """The backend by name; the iiwa gets the paper's impedance unless ``stiffness`` (N/m) says otherwise."""
+    from sono_mj.backends import make_backend
+
+    if robot == "none":
+        return make_backend("none")
+    from sono_mj.robot.scene import SceneOptions
+
+    impedance = dict(PAPER_IMPEDANCE)
+    if stiffness is not None:
+        impedance["k_tangential"], impedance["k_normal"] = stiffness
+    return make_backend(robot, scene_options=SceneOptions(**impedance), check_reachability=False)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from sono_mj.reconstruct import reconstruct, save_reconstruction
+
+    p = argparse.ArgumentParser(prog="python -m sono_mj.acquire", description=__doc__.splitlines()[0])
+    p.add_argument("volume", help="ground-truth volume (any format load_volume reads)")
+    p.add_argument("--out", required=True, help="output folder (sweep.igs.mha, sweep_config.xml, reconstruction)")
+    p.add_argument("--robot", default="iiwa", choices=["iiwa", "iiwa-kinematic", "none"])
+    p.add_argument("--stiffness", type=float, nargs=2, default=None, metavar=("TANGENTIAL", "NORMAL"), help="N/m (default the paper's 2000 50)")
+    defaults = SweepPlan()
+    for name in ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms"):
+        kind = int if name == "passes" else float
+        p.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(defaults, name))
+    p.add_argument("--method", default="sdw", choices=["sdw", "plus"], help="reconstruction (default the paper's sdw)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    truth = load_volume(args.volume)
+    plan = SweepPlan(**{k: getattr(args, k) for k in ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms")})
+    backend = make_robot(args.robot, tuple(args.stiffness) if args.stiffness else None)
+    try:
+        acq = acquire(truth, backend, plan, seed=args.seed, progress=True)
+    finally:
+        backend.close()
+    spacing_mm = float(truth.spacing.min() * 1e3)
+    seq_path, config_path = write_acquisition(acq, args.out, spacing_mm)
+    rec = reconstruct(read_sequence(seq_path), read_device_set(config_path), method=args.method, progress=True)
+    out = save_reconstruction(rec, Path(args.out) / "reconstructed.mha", up="+z", goal=truth.goal, source={"sequence": str(seq_path), "ground_truth": str(args.volume)})
+    report = {"out": str(out), "frames": int(len(acq.images)), **acq.info, "reconstruction": rec.stats, "agreement": compare(rec.to_volume("+z"), truth)}
+    (Path(args.out) / "report.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
