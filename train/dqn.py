@@ -227,8 +227,8 @@ def env_kwargs(cfg: Config, mode: str, num_envs: int = 1) -> dict[str, Any]:
 
 def _make_env(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
     import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0 in worker processes)
-    import train.toy  # noqa: F401  (registers the test task)
 
+    # other tasks opt in by id: "module:EnvId" makes gymnasium import the module first
     return gym.make(env_id, **kwargs)
 
 
