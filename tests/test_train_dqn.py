@@ -20,7 +20,7 @@ import torch
 
 from train.checkpoint import latest_checkpoint, load_checkpoint
 from train.dqn import Config, GreedyQPolicy, Rollout, episode_seed, load_q_network, main, make_vector_env, train
-from train.toy import ENV_ID, ToyNavEnv
+from tests.toy import ENV_ID, ToyNavEnv
 
 
 @pytest.fixture(scope="module")
@@ -216,6 +216,19 @@ def test_smoke_run_robot_iiwa(tmp_path: Path, phantom_file: str) -> None:
     if importlib.util.find_spec("sono_mj.backends.iiwa") is None:
         pytest.skip("sono_mj.backends.iiwa (the KUKA iiwa backend) does not exist yet")
     _smoke(tmp_path, "iiwa", phantom_file, "--max-steps", "10", "--pretrain-demos", "40", "--iterations", "5", "--checkpoint-interval", "20")
+
+
+def test_the_trainer_does_not_import_test_code():
+    """The toy task is test code: training imports it only when a run names it by
+    ``tests.toy:...`` (gymnasium's module:id form)."""
+    code = ("import sys, gymnasium as gym, train.dqn; "
+            "assert not any(m.startswith('tests') for m in sys.modules), sorted(m for m in sys.modules if m.startswith('tests')); "
+            "assert 'SonoMJTrain/ToyNav-v0' not in gym.registry")
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    env = gym.make(ENV_ID)  # the explicit opt-in
+    assert isinstance(env.unwrapped, ToyNavEnv)
+    env.close()
 
 
 def test_worker_processes_get_single_threaded_confidence_maps():

@@ -18,7 +18,7 @@ from train.augment import Augmentation
 from train.dqn import Config, Rollout, dqn_update, make_vector_env, td_targets
 from train.replay import ReplayMemory
 from train.sononet import SonoNet16
-from train.toy import ENV_ID
+from tests.toy import ENV_ID
 
 K, H, W = 4, 3, 2
 GAMMA = 0.9

@@ -1,4 +1,6 @@
-"""A tiny navigation task with a known optimal policy, for testing the DQN code.
+"""A tiny navigation task with a known optimal policy, for testing the DQN code (test code:
+the trainer never imports it; a run opts in with ``--env-id tests.toy:SonoMJTrain/ToyNav-v0``,
+gymnasium's ``module:id`` form, which imports this module in every worker process).
 
 ``SonoMJTrain/ToyNav-v0`` (registered on import) mimics ``SonoMJ/ProbeNav-v0``'s
 interface: uint8 observations ``(frame_stack, H, W)``, ``Discrete(10)`` actions, the
@@ -21,7 +23,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-ENV_ID = "SonoMJTrain/ToyNav-v0"
+REGISTERED_ID = "SonoMJTrain/ToyNav-v0"
+#: What a test passes as ``env_id``: gymnasium imports ``tests.toy`` before making it.
+ENV_ID = f"tests.toy:{REGISTERED_ID}"
 
 
 class ToyNavEnv(gym.Env):
@@ -123,5 +127,5 @@ class ToyNavEnv(gym.Env):
         return {self.expert_action()}
 
 
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point=ToyNavEnv)
+if REGISTERED_ID not in gym.registry:
+    gym.register(id=REGISTERED_ID, entry_point=ToyNavEnv)
