@@ -202,6 +202,8 @@ def _smoke(tmp_path: Path, robot: str, volume: str, *extra: str) -> None:
     assert net(torch.zeros(1, 4, 32, 32, dtype=torch.uint8)).shape == (1, 10)
     summary = json.loads((run / "summary.json").read_text())
     assert set(summary["eval"]) == {"greedy", "random", "expert"}
+    # eval.evaluate's protocol (the one evaluation loop): --eval-episodes 1 -> 1 volume x 3 seeded starts
+    assert [row["cases"] for row in summary["eval"].values()] == [3, 3, 3]
     config = json.loads((run / "config.json").read_text())
     assert config["preset"] == "smoke" and config["image_shape"] == [32, 32] and config["robot"] == robot
     assert any((run / "tb" / "rl").iterdir())

@@ -19,14 +19,15 @@ bookkeeping, the losses, and :func:`train`, which runs
    / 1e-4 at 40k / 80k / 110k training steps, until ``iterations`` training steps
    (160k intra-patient, 200k inter-patient);
 4. **evaluation** of the greedy policy against the random and expert policies on the
-   training volumes (test-mode termination), written to ``summary.json``.
+   training volumes and on the test split, both by :func:`eval.evaluate.evaluate`'s
+   protocol (seeded starts, test-mode termination), written to ``summary.json``.
 
 "Iterations" are read as training steps (network updates): the paper's learning-rate
 schedule runs to 110k+ training steps, which 160k interaction steps (16k updates at one
 per 10 steps) would never reach. The paper preset is therefore 1.6M interaction steps.
 
 Seeds: episode ``e`` of environment ``i`` is reset with the seed
-``SeedSequence([0, seed + i, e])`` (evaluation: ``[1, seed + i, e]``), so environment ``i``
+``derived_seed(0, seed + i, e)`` (:mod:`sono_mj.seeding`), so environment ``i``
 of a run seeded ``s`` follows the same episodes as environment 0 of a run seeded
 ``s + i``, whatever the number of parallel environments, and worker processes
 (``AsyncVectorEnv``) give exactly the results of in-process ones (``--vector sync``).
@@ -60,7 +61,7 @@ from train.replay import ReplayMemory
 from train.schedules import epsilon_at, paper_lr_schedule
 from train.sononet import SonoNet16, count_parameters
 
-TRAIN_SEEDS, EVAL_SEEDS = 0, 1
+TRAIN_SEEDS = 0  # purpose key of the training episodes' seeds (episode_seed)
 
 
 # ====================================================================== configuration
@@ -514,56 +515,18 @@ def load_q_network(path: str | Path, map_location: str | torch.device = "cpu") -
 
 
 # ====================================================================== evaluation
-def evaluate(policy: Callable[[np.ndarray, Any], np.ndarray], cfg: Config, episodes: int, envs: VectorEnv | None = None) -> dict[str, Any]:
-    """Run ``episodes`` test-mode episodes on the training volumes; the same start poses for
-    every policy (episode ``e`` of environment ``i`` has a fixed seed). ``envs``: test-mode
-    environments to reuse (default: made and closed here)."""
-    own = envs is None
-    if envs is None:
-        envs = make_vector_env(cfg, mode="test", num_envs=max(1, min(cfg.num_envs, episodes)))
-    n = envs.num_envs
-    try:
-        rollout = Rollout(envs, seed=cfg.seed, purpose=EVAL_SEEDS)
-        obs = rollout.reset()
-        quota = [len(range(i, episodes, n)) for i in range(n)]
-        results: list[dict[str, Any]] = []
-        while any(int(rollout.episode[i]) < quota[i] for i in range(n)):
-            obs, finished = rollout.step(policy(obs, envs))
-            results += [ep for ep in finished if ep["episode"] < quota[ep["env"]]]
-    finally:
-        if own:
-            envs.close()
-    results.sort(key=lambda ep: (ep["episode"], ep["env"]))
-    mean = lambda key: float(np.mean([ep[key] for ep in results]))  # noqa: E731
-    return {
-        "episodes": len(results),
-        "success_rate": mean("success"),
-        "goal_rate": mean("goal_reached"),
-        "position_error_mm": mean("position_error_mm"),
-        "orientation_error_deg": mean("orientation_error_deg"),
-        "start_position_error_mm": mean("start_position_error_mm"),
-        "start_orientation_error_deg": mean("start_orientation_error_deg"),
-        "position_improvement_mm": mean("start_position_error_mm") - mean("position_error_mm"),
-        "orientation_improvement_deg": mean("start_orientation_error_deg") - mean("orientation_error_deg"),
-        "improvement_per_step": mean("improvement_per_step"),
-        "steps": mean("length"),
-        "return": mean("return"),
-    }
-
-
-def evaluate_baselines(q_net: torch.nn.Module, cfg: Config, device: torch.device, episodes: int) -> dict[str, dict[str, Any]]:
-    """Greedy Q-network, random and expert policies on the same start poses."""
-    from sono_mj.policies import ExpertPolicy, RandomPolicy
-
-    envs = make_vector_env(cfg, mode="test", num_envs=max(1, min(cfg.num_envs, episodes)))
-    try:
-        return {
-            "greedy": evaluate(GreedyQPolicy(q_net, device), cfg, episodes, envs),
-            "random": evaluate(RandomPolicy(int(envs.single_action_space.n), seed=cfg.seed), cfg, episodes, envs),
-            "expert": evaluate(ExpertPolicy(), cfg, episodes, envs),
-        }
-    finally:
-        envs.close()
+def training_volume_evaluation(q_net: torch.nn.Module, cfg: Config, device: torch.device, episodes: int,
+                               baselines: bool = True) -> dict[str, dict[str, Any]] | None:
+    """The greedy policy (and with ``baselines`` the random and expert policies) on the
+    training volumes, by :func:`eval.evaluate.evaluate`'s protocol (the one evaluation
+    loop): the first ``ceil(episodes / 3)`` training volumes (``--volumes`` when given) x
+    3 seeded starts, test-time termination. None for a task that is not ProbeNav-v0 (the
+    protocol measures achieved probe poses)."""
+    if cfg.env_id != "SonoMJ/ProbeNav-v0":
+        return None
+    volumes = list(cfg.volumes) if cfg.volumes else None
+    return protocol_evaluation(q_net, cfg, device, "train", volumes=volumes, max_volumes=math.ceil(episodes / 3),
+                               baselines=baselines)
 
 
 def row_figures(summary: dict[str, Any]) -> dict[str, Any]:
@@ -818,8 +781,9 @@ def train(cfg: Config) -> dict[str, Any]:
                 checkpoint(f"step_{0:09d}")
                 if cfg.eval_pretrained:  # no RNG of the run is touched
                     pre: dict[str, Any] = {}
-                    if cfg.eval_episodes > 0:
-                        pre["train_volumes"] = evaluate(GreedyQPolicy(q_net, device), cfg, cfg.eval_episodes)
+                    train_rows = training_volume_evaluation(q_net, cfg, device, cfg.eval_episodes, baselines=False) if cfg.eval_episodes > 0 else None
+                    if train_rows is not None:
+                        pre["train_volumes"] = train_rows["greedy"]
                         for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
                             writers["pretrain"].add_scalar(f"eval_greedy/{key}", pre["train_volumes"][key], c["pretrain_steps"])
                     if cfg.test_eval and has_test_split(cfg):
@@ -910,9 +874,10 @@ def train(cfg: Config) -> dict[str, Any]:
     if not stopped:
         atomic_torch_save({"net_config": q_net.config(), "state_dict": q_net.state_dict(),
                            "image_shape": list(cfg.image_shape), "frame_stack": cfg.frame_stack}, run_dir / "q_network.pt")
-        if cfg.eval_episodes > 0:
-            t0 = time.perf_counter()
-            summary["eval"] = evaluate_baselines(q_net, cfg, device, cfg.eval_episodes)
+        t0 = time.perf_counter()
+        train_rows = training_volume_evaluation(q_net, cfg, device, cfg.eval_episodes) if cfg.eval_episodes > 0 else None
+        if train_rows is not None:
+            summary["eval"] = train_rows
             summary["eval_seconds"] = time.perf_counter() - t0
             for name, res in summary["eval"].items():
                 for key in ("success_rate", "position_error_mm", "orientation_error_deg", "improvement_per_step"):
