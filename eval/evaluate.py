@@ -35,6 +35,7 @@ import numpy as np
 import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
 from eval.metrics import EpisodeMetrics, episode_metrics, summarise
 from eval.policy import EvalPolicy, load_checkpoint_policy, make_baseline, parse_checkpoint_spec
+from sono_mj.backends import use_headless_gl
 from sono_mj.exceptions import SonoMJError
 from sono_mj.imaging import IMAGE_SHAPE, sample_image
 from sono_mj.pose import ProbePose
@@ -149,7 +150,7 @@ def run_episode(
     final_event = "max_steps" if truncated and not terminated else str(info["event"])
     achieved = ProbePose.from_matrix(info["probe_pose"])
     final_image, goal_image = ssim_images(base, achieved, goal)
-    return episode_metrics(
+    metrics = episode_metrics(
         step_improvements=improvements,
         achieved=achieved,
         goal=goal,
@@ -163,6 +164,8 @@ def run_episode(
         start=start,
         confidence_changes=confidence_changes or None,
     )
+    metrics.extra["reconfigurations"] = int(info.get("reconfigurations", 0))  # the arm's (robot="iiwa")
+    return metrics
 
 
 @dataclass
@@ -261,6 +264,7 @@ def evaluate(
                     skipped.append({"volume_index": case.volume_index, "case": case.case, "error": str(err)})
                 bar.update(1)
             summary = summarise(results) if results else {"cases": 0}
+            summary["reconfigurations"] = sum(int(c.extra.get("reconfigurations", 0)) for c in results)
             rows.append(RowResult(policy.label, kind, results, summary, source, skipped))
     finally:
         bar.close()
@@ -344,6 +348,9 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
     if with_c:
         lines += ["", "Mean confidence change Δc per step (ROI mean of the confidence map): "
                   + "; ".join(f"{label} {_pm(c['mean'], c['std'], 4)}" for label, c in with_c) + "."]
+    if p["robot"] != "none":
+        lines += ["", "Arm reconfigurations (lift, wrist turn, back down) over the cases: "
+                  + "; ".join(f"{r.label} {r.summary.get('reconfigurations', 0)}" for r in evaluation.rows) + "."]
     if paper_reference and p["setting"] in PAPER_TABLE:
         lines += ["", "For reference, the paper's Table I (real volumes, no robot):", "", HEADER, RULE]
         lines.append(_paper_row(*INTRA_OBSERVER))
@@ -454,6 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    use_headless_gl()  # before mujoco is first imported (robot="iiwa"); a user's MUJOCO_GL stays
     args = build_parser().parse_args(argv)
     if args.merge:
         tables = []

@@ -1,5 +1,7 @@
 """Reachability over the start region, and the documented failure rule of a move:
-unreachable, joint-limit and unstable commands leave the probe at its last valid pose."""
+unreachable, joint-limit, collision, joint-speed, torque and unstable commands leave the
+probe at its last valid pose; the motion checks run at every physics step and stop the
+move at the step that fails."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -14,7 +17,7 @@ from sono_mj.backends import make_backend
 from sono_mj.backends.base import MOVE_STATUSES
 from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
 from sono_mj.pose import ProbePose
-from sono_mj.robot.kinematics import JOINT_LIMITS, forward_kinematics
+from sono_mj.robot.kinematics import JOINT_LIMITS, JOINT_SPEEDS, forward_kinematics
 from sono_mj.robot.scene import SceneOptions
 from sono_mj.surface import extract_surface
 from sono_mj.task import apply_action
@@ -83,8 +86,12 @@ def test_unreachable_target_leaves_the_probe_in_place(back):
     check_move(backend, surface, start, backend.move(start))  # the robot goes on normally
 
 
-def test_turning_past_the_joint_range_is_a_joint_limit(back):
-    volume, surface, backend = back
+def test_turning_past_the_joint_range_is_a_joint_limit():
+    """Without reconfiguration (tests/test_iiwa_wrist.py has the reconfiguring arm)."""
+    volume = curved_back()
+    surface = extract_surface(volume)
+    backend = make_backend("iiwa", reconfigure=False, check_reachability=False)
+    backend.load(volume, surface)
     commanded = centre_pose(volume, surface)
     backend.reset(commanded, np.random.default_rng(1))
     statuses = []
@@ -102,6 +109,7 @@ def test_turning_past_the_joint_range_is_a_joint_limit(back):
     assert len(statuses) > 20  # it got far before the limit
     back_cmd, _ = apply_action(commanded, 9, 5e-3, np.deg2rad(5.0), surface)
     check_move(backend, surface, back_cmd, backend.move(back_cmd))  # turning back works
+    backend.close()
 
 
 def test_a_probe_pointing_up_is_not_executed(back):
@@ -111,8 +119,13 @@ def test_a_probe_pointing_up_is_not_executed(back):
     before = backend.move(start)
     flipped = ProbePose(start.position, start.rotation @ np.diag([1.0, -1.0, -1.0]))
     result = backend.move(flipped)
-    assert result.status in ("ik_not_converged", "joint_limit", "self_collision", "unreachable")
-    assert not result.info["ik_converged"] or result.status == "self_collision"
+    # the wrist centre is within reach (0.66 m < d3 + d5), but the IK runs into the joint
+    # ranges trying to turn the probe over, and no wrist-flipped configuration reaches it either
+    wrist = flipped.position - 0.286 * flipped.z_axis
+    assert np.linalg.norm(wrist - backend.shoulder) < 0.8 - 1e-3
+    assert result.status == "joint_limit"
+    assert not result.info["ik_converged"]
+    assert result.info["reconfiguration"]["planned"] is False
     assert_stayed(result, before.achieved, before.info["joint_positions"])
 
 
@@ -129,18 +142,20 @@ def test_a_blown_up_simulation_is_unstable_and_restored(back):
     check_move(backend, surface, step, backend.move(step))
 
 
-def test_diverging_gains_are_reported_unstable_not_raised():
+def test_a_servo_the_motors_cannot_deliver_is_a_torque_limit_not_an_exception():
     volume = curved_back()
     surface = extract_surface(volume)
-    # a 20 ms step with a 1e6 N m/rad joint servo: explicit position gains diverge
+    # a 20 ms step with a 1e6 N m/rad joint servo: the servo asks for more than the motors
+    # have (it would diverge); the saturated torque is caught at the step it happens
     options = SceneOptions(timestep=0.02, k_joint=1e6)
     backend = make_backend("iiwa", scene_options=options, check_reachability=False)
     backend.load(volume, surface)
     result = backend.reset(centre_pose(volume, surface), np.random.default_rng(4))
-    assert result.status == "unstable"
+    assert result.status == "torque_limit"
+    assert result.info["failure"]["step"] < 10 and "saturates" in result.info["failure"]["detail"]
     assert isinstance(result.achieved, ProbePose) and np.all(np.isfinite(result.achieved.position))
-    result = backend.move(centre_pose(volume, surface))
-    assert result.status in MOVE_STATUSES
+    result = backend.move(centre_pose(volume, surface))  # no valid state yet: the move is a reset
+    assert result.status == "torque_limit"
     backend.close()
 
 
@@ -165,5 +180,92 @@ def test_a_pose_that_drives_the_wrist_into_the_patient_is_a_collision(back):
     deep = ProbePose(backend.base_pos + t[:3, 3], t[:3, :3])
     assert deep.position[2] < surface.height(*deep.position[:2]) - 0.02  # the face deep inside
     result = backend.move(deep)
-    assert result.status == "self_collision", result.status
+    assert result.status == "collision", result.status  # an arm link in the patient, not link on link
+    assert_stayed(result, before.achieved, before.info["joint_positions"])
+
+
+def first_step(flags: np.ndarray) -> int:
+    hits = np.flatnonzero(flags)
+    assert hits.size, "the recorded motion never crosses the limit"
+    return int(hits[0])
+
+
+def test_an_obstacle_on_the_path_stops_the_move_at_the_step_it_is_hit():
+    """A box on the bed beside the path of link 7's housing, clear of it at both ends of a
+    30 mm slide: the IK solution and the start are collision-free, the motion is not."""
+    volume = curved_back()
+    surface = extract_surface(volume)
+    start = centre_pose(volume, surface)
+    free = make_backend("iiwa", check_reachability=False)
+    free.load(volume, surface)
+    free.reset(start, np.random.default_rng(0))
+    command, _ = apply_action(start, 0, 0.03, 0.0, surface)
+    free.start_recording()
+    assert free.move(command).ok
+    path = free.recorded()["qpos"]
+    model, data = free.model, mujoco.MjData(free.model)
+    link7 = model.geom("link7_geom").id
+    data.qpos[:] = path[len(path) // 2]
+    mujoco.mj_kinematics(model, data)
+    axis = data.geom_xmat[link7].reshape(3, 3)[:, 2]
+    side = np.cross(axis, command.position - start.position)
+    side /= np.linalg.norm(side)
+    half = 1.5e-3  # a 3 mm cube overlapping the housing's side by 1 mm at mid-path
+    centre = data.geom_xpos[link7] + (model.geom_size[link7, 0] + half - 1e-3) * side
+    free.close()
+
+    backend = make_backend("iiwa", check_reachability=False,
+                           scene_options=SceneOptions(obstacles=((tuple(centre), (half, half, half)),)))
+    backend.load(volume, surface)
+    before = backend.reset(start, np.random.default_rng(0))
+    assert before.ok
+    backend.start_recording()
+    result = backend.move(command)
+    assert result.status == "collision"
+    failure = result.info["failure"]
+    assert failure["detail"] == "link7_geom touches obstacle0"
+    # independent: collide every recorded state in a fresh MjData; the move stopped at the first contact
+    model, data = backend.model, mujoco.MjData(backend.model)
+    obstacle = model.geom("obstacle0").id
+    recorded = backend.recorded()["qpos"]
+    hits = []
+    for q in recorded:
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_collision(model, data)
+        hits.append(any(obstacle in tuple(pair) for pair in data.contact.geom[: data.ncon]))
+    assert failure["step"] == first_step(np.array(hits)) == len(recorded) - 1
+    assert 0 < failure["step"] < len(path) - 1  # mid-path, not at either end
+    assert_stayed(result, before.achieved, before.info["joint_positions"])
+    backend.close()
+
+
+@pytest.mark.parametrize("fraction", [0.9, 1.1])
+def test_a_reduced_speed_limit_stops_the_move_at_the_step_it_is_passed(fraction):
+    """Speed limits at 0.9 (1.1) of the peak joint speeds a 5 deg turn about z_P reaches:
+    the move fails with "joint_speed" at the first step beyond a limit (is executed)."""
+    volume = curved_back()
+    surface = extract_surface(volume)
+    start = centre_pose(volume, surface)
+    command, _ = apply_action(start, 8, 5e-3, np.deg2rad(5.0), surface)
+    runs = []
+    for limits in (None, "reduced"):
+        if limits == "reduced":
+            limits = fraction * np.abs(runs[0]["qvel_next"]).max(axis=0)
+            assert np.all(limits < JOINT_SPEEDS)  # stricter than the published speeds
+        backend = make_backend("iiwa", check_reachability=False, joint_speed_limits=limits)
+        backend.load(volume, surface)
+        before = backend.reset(start, np.random.default_rng(0))
+        backend.start_recording()
+        result = backend.move(command)
+        runs.append(backend.recorded())
+        backend.close()
+    if fraction > 1.0:
+        assert result.ok
+        return
+    assert result.status == "joint_speed"
+    crossing = first_step((np.abs(runs[0]["qvel_next"]) > limits).any(axis=1))
+    assert result.info["failure"]["step"] == crossing == len(runs[1]["qvel_next"]) - 1
+    joint = int(np.argmax(np.abs(runs[0]["qvel_next"][crossing]) / limits))
+    assert result.info["failure"]["detail"].startswith(f"joint{joint + 1} at ")
     assert_stayed(result, before.achieved, before.info["joint_positions"])

@@ -6,11 +6,14 @@ the settled probe is within 0.5 mm (tangential) and 0.5 deg of the commanded pos
 face within 1 mm of the commanded skin point along the normal, pressing 5 +- 1 N, no
 joint outside its range and no contact loss longer than a few milliseconds. The achieved
 pose is checked against the numpy DH chain (independent of MuJoCo's kinematics) and the
-force against MuJoCo's contact solution (independent of the touch sensor).
+force against MuJoCo's contact solution (independent of the touch sensor). The joint
+torques the motion needs come from inverse dynamics of the recorded trajectory (gravity
+included), against the iiwa 7's published limits.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -95,8 +98,6 @@ def check_move(backend, surface, commanded: ProbePose, result, dynamic: bool = T
     q = info["joint_positions"]
     assert q.shape == (7,)
     assert np.all(np.abs(q) <= JOINT_LIMITS + 1e-6), q
-    torque = backend.data.qfrc_actuator[backend.ctrl.vadr]
-    assert np.all(np.abs(torque) <= JOINT_TORQUES + 1e-6), torque  # published torque limits
     # achieved pose = DH forward kinematics of the joints (independent reference)
     t = forward_kinematics(q, TOOL)
     np.testing.assert_allclose(achieved.position, backend.base_pos + t[:3, 3], atol=1e-9)
@@ -185,3 +186,87 @@ def test_reset_at_any_yaw_presses_5_newton(scene):
         commanded = ProbePose.upright(start.position, yaw)
         result = backend.reset(commanded, rng)
         check_move(backend, surface, commanded, result, moving=False)
+
+
+def inverse_dynamics(model: mujoco.MjModel, recorded: dict) -> np.ndarray:
+    """Joint torques ``(K, 7)`` that realise the recorded steps: ``mj_inverse`` of each
+    state with the realised acceleration ``(qvel_next - qvel) / dt`` (discrete-time inverse
+    of the integrator). Gravity is in the bias force: the scene's gravity compensation is
+    produced by the actuators (actgravcomp), so nothing passive carries it."""
+    model = copy.copy(model)
+    model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_INVDISCRETE
+    assert not np.any(model.jnt_actgravcomp == 0)
+    data = mujoco.MjData(model)
+    torques = np.empty_like(recorded["qvel"])
+    for k in range(len(torques)):
+        data.qpos[:], data.qvel[:] = recorded["qpos"][k], recorded["qvel"][k]
+        data.qacc[:] = (recorded["qvel_next"][k] - recorded["qvel"][k]) / model.opt.timestep
+        mujoco.mj_inverse(model, data)
+        torques[k] = data.qfrc_inverse
+    return torques
+
+
+def assert_within_torque_limits(torques: np.ndarray, limits: np.ndarray) -> None:
+    peak = np.abs(torques).max(axis=0)
+    assert np.all(peak <= limits), f"peak torques {np.round(peak, 2)} N m exceed {np.round(limits, 2)} N m"
+
+
+def scan_sequence(volume, surface, seed: int, count: int) -> tuple[ProbePose, list[ProbePose]]:
+    rng = np.random.default_rng(seed)
+    commanded = random_start(volume, surface, rng)
+    start, sequence = commanded, []
+    while len(sequence) < count:
+        level = int(rng.integers(1, 6))
+        new, violated = apply_action(commanded, int(rng.integers(10)), level * 1e-3, np.deg2rad(level), surface)
+        if not violated:
+            sequence.append(new)
+            commanded = new
+    return start, sequence
+
+
+def test_the_torques_the_motion_needs_are_within_the_iiwa_limits():
+    volume, surface = load("curved-back")
+    backend = make_backend("iiwa", check_reachability=False)
+    backend.load(volume, surface)
+    start, sequence = scan_sequence(volume, surface, seed=12, count=30)
+    backend.reset(start, np.random.default_rng(0))
+    backend.start_recording()
+    steps = []
+    for commanded in sequence:
+        result = backend.move(commanded)
+        assert result.ok, result.info["failure"]
+        steps.append(result.info["physics_steps"])
+    recorded = backend.recorded()
+    assert len(recorded["qpos"]) == sum(steps)
+    torques = inverse_dynamics(backend.model, recorded)
+    # the inverse dynamics reproduces what the actuators produced (the recording is complete):
+    # exactly where the forward contact solver converged, within a fraction of a N m where it
+    # stopped at its iteration limit (a few steps where contacts come and go) ...
+    diff = np.abs(torques - recorded["qfrc_actuator"]).max(axis=1)
+    assert np.mean(diff < 1e-6) > 0.99 and diff.max() < 0.5, (np.mean(diff < 1e-6), diff.max())
+    # ... gravity is in it: at rest joint 2 holds the arm's weight (tens of N m) ...
+    assert np.abs(torques[:, 1]).min() > 10.0
+    # ... and it stays within the published torques (176 176 110 110 110 40 40 N m)
+    assert_within_torque_limits(torques, JOINT_TORQUES)
+    peak = np.abs(torques).max(axis=0)
+    print(f"\npeak torques {np.round(peak, 2)} N m, {np.round(100 * peak / JOINT_TORQUES, 1)} % of the limits")
+    # limits just below the measured peak: the check fails, and so does the backend's motion check
+    joint = int(np.argmax(peak / JOINT_TORQUES))
+    lowered = JOINT_TORQUES.copy()
+    lowered[joint] = 0.99 * peak[joint]
+    with pytest.raises(AssertionError, match="exceed"):
+        assert_within_torque_limits(torques, lowered)
+    crossing = int(np.flatnonzero(np.abs(torques[:, joint]) >= lowered[joint])[0])
+    move = int(np.searchsorted(np.cumsum(steps), crossing, side="right"))
+    backend.reset(start, np.random.default_rng(0))
+    backend.model.jnt_actfrcrange[joint] = (-lowered[joint], lowered[joint])
+    try:
+        for commanded in sequence[:move]:
+            assert backend.move(commanded).ok
+        result = backend.move(sequence[move])
+    finally:
+        backend.model.jnt_actfrcrange[joint] = (-JOINT_TORQUES[joint], JOINT_TORQUES[joint])
+    assert result.status == "torque_limit"
+    assert result.info["failure"]["step"] == crossing - sum(steps[:move])
+    assert result.info["failure"]["detail"].startswith(f"joint{joint + 1} saturates")
+    backend.close()

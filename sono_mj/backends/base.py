@@ -17,8 +17,12 @@ if TYPE_CHECKING:
     from sono_mj.surface import SurfaceMap
     from sono_mj.volume import Volume
 
-#: Status values of a move. Anything but "ok" means the probe stayed at its last valid pose.
-MOVE_STATUSES = ("ok", "unreachable", "ik_not_converged", "joint_limit", "self_collision", "unstable")
+#: Status values of a move. Anything but "ok" means the probe stayed at its last valid pose
+#: (the iiwa backend's module docstring says when each is given).
+MOVE_STATUSES = (
+    "ok", "unreachable", "ik_not_converged", "joint_limit", "self_collision", "collision",
+    "joint_speed", "torque_limit", "unstable",
+)
 
 
 @dataclass

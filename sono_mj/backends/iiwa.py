@@ -4,15 +4,25 @@ Per commanded pose (one action)::
 
     commanded probe pose (position on the skin, from the task)
       -> mink IK from the current joints            (sono_mj.robot.ik, daqp)
-      -> feasibility: reach, IK convergence, joint limits, arm collisions
+      -> feasibility: reach, IK convergence, joint limits, arm collisions at the solution
+         (a joint at its stop: reconfigure, see below)
       -> minimum-jerk trajectory q_ref(t) from the current joints to the IK solution
-         (IK knots if the arm reconfigures), and a Cartesian reference sliding along the
+         (IK knots for large joint changes), and a Cartesian reference sliding along the
          skin (z = surface(x, y))
       -> MuJoCo physics (2 ms steps): joint trajectory servo with inertia and damping
          feedforward, its reference floating along the skin normal, + Cartesian
-         impedance on the probe face pressing 5 N along the normal (sono_mj.robot.control)
+         impedance on the probe face pressing 5 N along the normal (sono_mj.robot.control);
+         after every physics step: arm contacts, joint torques, joint speeds (the move
+         stops at the first step that fails one)
       -> settle until the probe face is still, then the achieved pose = forward
          kinematics of the site probe_face (and info: joints, contact force, errors)
+
+The backend never sees the goal: ``load`` reads the volume's geometry (name, grid,
+bounds) and the skin surface only. The arm configuration at a reset comes from the start
+pose alone (the one with the most joint-7 room both ways, :meth:`IiwaBackend.reset`);
+when a command needs a joint past its stop the arm reconfigures as a real scanning robot
+would: it lifts off along the probe axis, flips the wrist in the air and comes back down
+under force control (:meth:`IiwaBackend._reconfigure`, ``info["reconfigured"]``).
 
 The scene is composed per volume with ``mujoco.MjSpec`` (sono_mj.robot.scene; why MjSpec
 and not dm_control.mjcf: see there) and cached per volume.
@@ -27,25 +37,35 @@ probe stays at (or returns to) its last valid pose, i.e. the robot state before 
 
 * ``"unreachable"``: the wrist centre the pose needs lies beyond the arm's reach
   (``|wrist - shoulder| > d3 + d5 - 1 mm``);
-* ``"joint_limit"``: the IK did not converge and a joint sits at its range limit, or the
-  settled arm is outside a range;
+* ``"joint_limit"``: the IK did not converge and a joint sits at its range limit and no
+  reconfiguration is possible (or ``reconfigure=False``), or the settled arm is outside a range;
 * ``"ik_not_converged"``: the IK did not converge within ``ik_iterations`` for another
   reason (singularity, a tilt the wrist cannot make);
-* ``"self_collision"``: an arm link touches another link, the bed or the patient at the
-  IK solution or during the move;
-* ``"unstable"``: the simulation produced a non-finite state, joint speeds above
-  ``max_joint_speed`` or a MuJoCo bad-acceleration warning; the last valid state is restored.
+* ``"self_collision"``: two arm geoms (links, probe holder and handle) touch, and
+  ``"collision"``: an arm geom touches the patient, the bed or an obstacle -- at the IK
+  solution, at any physics step of the move or at the settled state;
+* ``"torque_limit"``: at a physics step a joint's actuators (servo, feedforward,
+  Cartesian impedance and gravity compensation together) reach the published torque,
+  where MuJoCo clamps them (``actuatorfrcrange``): the motors saturate;
+* ``"joint_speed"``: at a physics step a joint is faster than ``joint_speed_limits``
+  (default the published speeds);
+* ``"unstable"``: the simulation produced a non-finite state or a MuJoCo bad-state
+  warning.
 
-The episode continues after a failed move (the task decides what to do with the status).
+The motion checks run after every physics step; the first that fails stops the move there
+and ``info["failure"]`` says which (``status``, ``detail`` naming the joint or the geoms,
+``step`` of the move counted from 0, ``time_s``). Then the saved state of the last valid
+pose is restored (the documented roll-back; nothing else is teleported). The episode
+continues after a failed move (the task decides what to do with the status).
+
+A reconfiguring move's ``contact_lost_ms`` counts from the landing (the lift is planned).
+Headless rendering needs ``MUJOCO_GL=egl`` (or ``osmesa``) set before mujoco is first
+imported: :func:`sono_mj.backends.use_headless_gl` at the entry points does that.
 """
 
 from __future__ import annotations
 
 import os
-
-if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-    os.environ["MUJOCO_GL"] = "egl"  # headless offscreen rendering (must precede importing mujoco)
-
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -56,10 +76,13 @@ import numpy as np
 from sono_mj.backends.base import MoveResult
 from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
 from sono_mj.pose import ProbePose, orientation_error, rotation_about
-from sono_mj.robot.control import FastSurface, ImpedanceController, mat2quat, min_jerk, robot_contacts, rotvec
+from sono_mj.robot.control import (
+    FastSurface, ImpedanceController, mat2quat, min_jerk, robot_contact_status, robot_contacts, rotvec,
+)
 from sono_mj.robot.control import expmap as _expmap
 from sono_mj.robot.ik import IKResult, ProbeIK
 from sono_mj.robot.kinematics import DH_D, JOINT_NAMES, JOINT_SPEEDS, SHOULDER_TO_WRIST
+from sono_mj.robot.reconfigure import joint7_room, joint_margin, linear_path, wrist_seeds
 from sono_mj.robot.scene import SceneOptions, build_scene, default_base_pose
 
 if TYPE_CHECKING:
@@ -74,6 +97,25 @@ FACE_TO_WRIST = 0.160 + DH_D[6]
 FLOAT_DOWN, FLOAT_UP = 2e-3, 1e-4
 #: Joint-7 room (rad) below which the reachability check does not require 30 deg tilts.
 J7_ROOM = 0.25
+#: A reset looks at the wrist-flipped configurations when joint 7 has less room than this (rad)
+#: either way; one of the two families always has more (the flip moves joint 7 by half a turn).
+START_ROOM = np.pi / 2
+#: A reconfiguration is worth it when it gains at least this much joint-7 room (rad).
+RECONFIGURE_GAIN = 0.5
+#: Joints 1-6 of a chosen configuration keep at least this distance (rad) from their ranges.
+JOINT_MARGIN = 0.1
+#: Lifts off the skin along the probe axis (m) tried, in order, for a reconfiguration.
+LIFT_HEIGHTS = (0.03, 0.06, 0.10)
+#: The probe face stays this far (m) above the skin along a reconfiguration's air path ...
+AIR_CLEARANCE = 0.01
+#: ... checked at joint-path samples this far apart (rad, largest joint change).
+AIR_SAMPLE = 0.05
+#: Peak speed (m/s) of the probe face in a reconfiguration's phases.
+AIR_FACE_SPEED = 0.1
+#: A reconfiguration's descent aims this far (m) into the skin along the probe axis.
+LANDING_DEPTH = 1e-3
+#: Points of the probe face in the probe frame (m): the centre and both ends of the array.
+FACE_POINTS = (np.zeros(3), np.array([0.0, 0.02868, -0.00904]), np.array([0.0, -0.02868, -0.00904]))
 #: Candidate base placements (offset from the region centre along -x, height below its skin), m.
 BASE_CANDIDATES = (
     (0.55, 0.27), (0.575, 0.23), (0.55, 0.29), (0.525, 0.27), (0.575, 0.25),
@@ -102,7 +144,8 @@ class IiwaBackend:
         reset_settle_time: settling (s) after a reset.
         ik_iterations: IK iterations per move.
         check_reachability: verify the start region when a volume is loaded.
-        max_joint_speed: joint speed (rad/s) above which the simulation counts as unstable.
+        joint_speed_limits: joint speeds (rad/s, 7) a move must not exceed at any physics step
+            (default the published speeds, ``JOINT_SPEEDS``); a lower one is a reduced-speed mode.
         cache_size: compiled scenes kept (per volume).
         chunk: physics steps between two samples of the tip contact.
         ref_every: physics steps between two updates of the references.
@@ -110,6 +153,12 @@ class IiwaBackend:
             or turns faster than 10 x this (rad/s).
         knot_spacing: largest joint change (rad) between two IK knots of a move's path.
         speed_fraction: peak joint speed of a move as a fraction of the published speeds.
+        reconfigure: when a command needs a joint past its stop, lift off, flip the wrist
+            and come back down (:meth:`_reconfigure`); False: such a command is refused
+            (``"joint_limit"``).
+        air_speed_fraction: peak joint speed of a reconfiguration's phases (fraction of the
+            published speeds).
+        config_iterations: IK iterations per candidate configuration (reset, reconfiguration).
     """
 
     name = "iiwa"
@@ -125,13 +174,16 @@ class IiwaBackend:
         reset_settle_time: float = 0.2,
         ik_iterations: int = 20,
         check_reachability: bool = True,
-        max_joint_speed: float = 10.0,
+        joint_speed_limits: np.ndarray | None = None,
         cache_size: int = 4,
         chunk: int = 1,
         ref_every: int = 4,
         settle_speed: float = 1e-3,
         knot_spacing: float = 0.1,
         speed_fraction: float = 0.25,
+        reconfigure: bool = True,
+        air_speed_fraction: float = 0.5,
+        config_iterations: int = 100,
     ) -> None:
         if move_time <= 0 or settle_time < 0 or max_settle_time < 0 or chunk < 1:
             raise ConfigurationError(
@@ -146,12 +198,22 @@ class IiwaBackend:
         self.reset_settle_time = float(reset_settle_time)
         self.ik_iterations = int(ik_iterations)
         self.check_reachability = bool(check_reachability)
-        self.max_joint_speed = float(max_joint_speed)
+        limits = JOINT_SPEEDS if joint_speed_limits is None else np.asarray(joint_speed_limits, dtype=float)
+        if limits.shape != (len(JOINT_NAMES),) or not np.all(limits > 0):
+            raise ConfigurationError(f"joint_speed_limits must be 7 positive speeds (rad/s), got {joint_speed_limits!r}")
+        self._speed_limits = limits.copy()
+        self._recording: dict[str, list] | None = None
+        self._violation: dict[str, Any] | None = None
+        self._steps = 0
         self.chunk = int(chunk)
         self.ref_every = max(self.chunk, int(ref_every) // self.chunk * self.chunk)
         self.settle_speed = float(settle_speed)
         self.knot_spacing = float(knot_spacing)
         self.speed_fraction = float(speed_fraction)
+        self.reconfigure = bool(reconfigure)
+        self.air_speed_fraction = float(air_speed_fraction)
+        self.config_iterations = int(config_iterations)
+        self._reconfigurations = 0
         self._cache: OrderedDict[tuple, _Scene] = OrderedDict()
         self._cache_size = int(cache_size)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -210,7 +272,6 @@ class IiwaBackend:
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         self._cache.move_to_end(key)
-        self._goal = volume.goal
         self._activate(scene, fast)
 
     def _activate(self, scene: _Scene, fast: FastSurface) -> None:
@@ -227,6 +288,11 @@ class IiwaBackend:
         self.home = self.model.key("home").qpos[self.ctrl.qadr].copy()
         self.shoulder = self.base_pos + np.array([0.0, 0.0, DH_D[0]])
         self.tip_radius = float(self.model.geom_size[self.model.geom("probe_tip").id, 0])
+        self._limits = self.model.jnt_range[: len(JOINT_NAMES)].copy()
+        if self.model.nv != len(JOINT_NAMES) or not np.array_equal(self.ctrl.vadr, np.arange(len(JOINT_NAMES))):
+            raise ConfigurationError(f"the scan scene must have the 7 arm joints as its only dofs, got nv={self.model.nv}")
+        self._arm_counter = self.model.sensor_adr[self.model.sensor("arm_contacts").id]
+        self._tip_counter = self.model.sensor_adr[self.model.sensor("tip_contacts").id]
         self._heading_sign = self._yaw_sign()
         mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key("home").id)
         self.ctrl.set_joint_reference(self.home)
@@ -350,9 +416,16 @@ class IiwaBackend:
         mujoco.mj_forward(self.model, d)
 
     def reset(self, start: ProbePose, rng: np.random.Generator | None = None) -> MoveResult:
-        """Solve IK for ``start``, write it to the joints, then settle in contact (physics)."""
+        """Solve IK for ``start``, write it to the joints, then settle in contact (physics).
+
+        The configuration is chosen from the start pose alone: the IK solution from the
+        heading-turned home posture, and when its joint 7 has less than ``START_ROOM``
+        left either way the wrist-flipped family too (:mod:`sono_mj.robot.reconfigure`);
+        the converged, collision-free one with the most joint-7 room both ways wins.
+        """
         self._require_loaded()
         start = self._check_pose(start)
+        self._violation, self._steps = None, 0
         best = None
         seed = self._seed(start)
         target = self._ik_target(start)
@@ -363,8 +436,8 @@ class IiwaBackend:
             if res.converged and not self._collides(res.q):
                 best = res
                 break
-        if best.converged:
-            best = self._wrist_for_goal(target, start, best)
+        if best.converged and joint7_room(best.q, self._limits) < START_ROOM:
+            best = self._roomiest([best, *self._configurations(target, best.q)]) or best
         status = self._failure_status(start, best)
         d = self.data
         mujoco.mj_resetDataKeyframe(self.model, d, self.model.key("home").id)
@@ -375,49 +448,29 @@ class IiwaBackend:
         mujoco.mj_forward(self.model, d)
         lost = 0.0
         if self.dynamics and status == "ok":
-            unstable, lost = self._run(int(round(self.reset_settle_time / self.model.opt.timestep)))
-            if unstable:
-                status = "unstable"
+            stopped, lost = self._run(int(round(self.reset_settle_time / self.model.opt.timestep)))
+            if stopped:
+                status = self._violation["status"] if self._violation else "unstable"
         self._commanded = start
+        self._reconfigurations = 0
         if status == "ok":
             self._save_valid()
         return self._result(start, status, best, lost)
 
-    def _q7_to_goal(self, q7: float, start: ProbePose) -> float:
-        """Joint 7 after turning the probe from ``start``'s heading to the goal's the short way."""
-        goal = getattr(self, "_goal", None)
-        if goal is None:
-            return q7
-        hs = np.arctan2(start.x_axis[1], start.x_axis[0])
-        hg = np.arctan2(goal.x_axis[1], goal.x_axis[0])
-        return q7 + float(np.angle(np.exp(1j * (hg - hs)))) * self._heading_sign
+    def _configurations(self, target: ProbePose, q: np.ndarray) -> list[IKResult]:
+        """Converged, collision-free IK solutions of ``target`` from the wrist-flipped seeds of ``q``."""
+        found = []
+        for seed in wrist_seeds(q, self._limits):
+            alt = self.ik.solve(target, seed, q_posture=seed, max_iters=self.config_iterations, dt=0.1)
+            if alt.converged and not self._collides(alt.q):
+                found.append(alt)
+        return found
 
-    def _wrist_for_goal(self, target: ProbePose, start: ProbePose, res: IKResult) -> IKResult:
-        """Pick the wrist configuration from which the goal's heading is reachable.
-
-        Joint 7 turns +-175 deg: from some start headings the short way to the goal's
-        heading passes its stop. The wrist-flipped configuration (q5 + pi, -q6, q7 + pi,
-        reached with the elbow turned) gives the same probe pose with joint 7 half a turn
-        away; it is used when it keeps joint 7 clear of its stop on the way to the goal and
-        the normal one does not.
-        """
-        hi = self.model.jnt_range[6, 1] - 0.15
-        if abs(self._q7_to_goal(res.q[6], start)) <= hi:
-            return res
-        best, best_margin = res, -np.inf
-        lo_r, hi_r = self.model.jnt_range[:7, 0], self.model.jnt_range[:7, 1]
-        for q3, q5 in ((0.9, 2.6), (-0.9, -2.6), (0.9, -2.6), (-0.9, 2.6), (2.0, 1.6), (-2.0, -1.6)):
-            for dq7 in (np.pi, -np.pi):
-                q0 = res.q.copy()
-                q0[2], q0[4], q0[5] = q3, q5, -res.q[5]
-                q0[6] = np.clip(res.q[6] + dq7, lo_r[6] + 0.05, hi_r[6] - 0.05)
-                alt = self.ik.solve(target, q0, q_posture=q0, max_iters=300, dt=0.1)
-                if not alt.converged or self._collides(alt.q) or abs(self._q7_to_goal(alt.q[6], start)) > hi:
-                    continue
-                margin = float(np.min(np.minimum(alt.q - lo_r, hi_r - alt.q)))
-                if margin > best_margin:
-                    best, best_margin = alt, margin
-        return best
+    def _roomiest(self, candidates: list[IKResult]) -> IKResult | None:
+        """The candidate with the most joint-7 room both ways among those whose joints 1-6
+        keep ``JOINT_MARGIN`` from their ranges (None if there is none)."""
+        usable = [c for c in candidates if c.converged and joint_margin(c.q, self._limits) >= JOINT_MARGIN]
+        return max(usable, key=lambda c: joint7_room(c.q, self._limits), default=None)
 
     def move(self, commanded: ProbePose) -> MoveResult:
         """Move the probe to ``commanded`` (on the skin) through IK and physics; see the module rules."""
@@ -425,37 +478,183 @@ class IiwaBackend:
         commanded = self._check_pose(commanded)
         if self._valid is None:
             return self.reset(commanded)
+        self._violation, self._steps = None, 0
         q_start = self.ctrl.q
         current = self.ctrl.site_pose()
         res = self.ik.solve(self._ik_target(commanded), q_start, max_iters=self.ik_iterations)
         status = self._failure_status(commanded, res)
+        if status == "joint_limit" and self.reconfigure:
+            return self._reconfigure(current, commanded, q_start, res)
         if status != "ok":
             self._restore_valid()
             return self._result(commanded, status, res, 0.0)
         lost = 0.0
         if not self.dynamics:
-            self.data.qpos[self.ctrl.qadr] = res.q
-            self.data.qvel[:] = 0.0
-            self.ctrl.set_target(commanded.position, commanded.rotation)
-            self.ctrl.set_joint_reference(res.q)
-            mujoco.mj_kinematics(self.model, self.data)
+            self._write_joints(res.q, commanded)
         else:
             knots = self._joint_knots(current, commanded, q_start, res.q)
             unstable, lost = self._trajectory(current, commanded, knots)
-            if unstable:
+            failure = self._settled_failure(unstable)
+            if failure:
                 self._restore_valid()
-                return self._result(commanded, "unstable", res, lost)
-            q = self.ctrl.q
-            rng = self.model.jnt_range[: len(JOINT_NAMES)]
-            if np.any(q < rng[:, 0] - 1e-3) or np.any(q > rng[:, 1] + 1e-3):
-                self._restore_valid()
-                return self._result(commanded, "joint_limit", res, lost)
-            if self.ctrl.robot_contacts():
-                self._restore_valid()
-                return self._result(commanded, "self_collision", res, lost)
+                return self._result(commanded, failure, res, lost)
         self._commanded = commanded
         self._save_valid()
         return self._result(commanded, "ok", res, lost)
+
+    def _write_joints(self, q: np.ndarray, commanded: ProbePose) -> None:
+        """Kinematic option: the joints are set to ``q`` (no physics)."""
+        self.data.qpos[self.ctrl.qadr] = q
+        self.data.qvel[:] = 0.0
+        self.ctrl.set_target(commanded.position, commanded.rotation)
+        self.ctrl.set_joint_reference(q)
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def _settled_failure(self, stopped: bool) -> str:
+        """Status after a physics move: the failed motion check, ``"unstable"``, a joint
+        outside its range or an arm contact at the settled state; "" when it is valid."""
+        if self._violation is not None:
+            return self._violation["status"]
+        if stopped:
+            return "unstable"
+        q = self.ctrl.q
+        if np.any(q < self._limits[:, 0] - 1e-3) or np.any(q > self._limits[:, 1] + 1e-3):
+            return "joint_limit"
+        mujoco.mj_forward(self.model, self.data)
+        contact = robot_contact_status(self.model, self.data)
+        return contact[0] if contact is not None else ""
+
+    # ------------------------------------------------------------ reconfiguration -----
+    def _reconfigure(self, current: ProbePose, commanded: ProbePose, q_start: np.ndarray, res: IKResult) -> MoveResult:
+        """The command needs a joint past its stop: lift, turn the wrist, come back down.
+
+        Plan: among the wrist-flipped IK solutions of the commanded pose
+        (:meth:`_configurations`) with at least ``RECONFIGURE_GAIN`` more joint-7 room than
+        now, the roomiest first; for lifts ``LIFT_HEIGHTS`` along ``-z_P`` (off the skin
+        along the probe axis): IK of the lifted current and commanded poses, and a straight
+        joint path between them in the air whose samples keep every arm link collision-free
+        and the probe face ``AIR_CLEARANCE`` above the skin. Execution (physics): lift
+        (press ramped off), turn (joint path, Cartesian references on the path's forward
+        kinematics), descend onto the skin (press ramped on), then settle in contact under
+        the force control of an ordinary move. ``info["reconfigured"]`` is True and
+        ``info["reconfiguration"]`` holds the lift, the simulated time and the joint path.
+        No plan: ``"joint_limit"`` as without reconfiguration.
+        """
+        target = self._ik_target(commanded)
+        room_now = joint7_room(q_start, self._limits)
+        candidates = [c for c in self._configurations(target, q_start) if joint7_room(c.q, self._limits) >= room_now + RECONFIGURE_GAIN]
+        candidates = [c for c in candidates if joint_margin(c.q, self._limits) >= JOINT_MARGIN]
+        candidates.sort(key=lambda c: -joint7_room(c.q, self._limits))
+        plan = None
+        for cand in candidates:
+            for lift in LIFT_HEIGHTS:
+                up_a = self.ik.solve(current.with_position(current.position - lift * current.z_axis), q_start,
+                                     max_iters=self.config_iterations, dt=0.1)
+                up_b = self.ik.solve(target.with_position(target.position - lift * target.z_axis), cand.q,
+                                     max_iters=self.config_iterations, dt=0.1)
+                if up_a.converged and up_b.converged and self._air_path_clear(up_a.q, up_b.q):
+                    plan = (lift, np.stack([q_start, up_a.q, up_b.q, cand.q]), cand)
+                    break
+            if plan is not None:
+                break
+        if plan is None:
+            self._restore_valid()
+            out = self._result(commanded, "joint_limit", res, 0.0)
+            out.info["reconfiguration"] = {"planned": False, "candidates": len(candidates)}
+            return out
+        lift, path, cand = plan
+        lost = 0.0
+        t0 = self.data.time
+        if not self.dynamics:
+            self._write_joints(cand.q, commanded)
+        else:
+            frame_quat = mat2quat(self.fast.frame(float(commanded.position[0]), float(commanded.position[1]))[1])
+            # the descent aims LANDING_DEPTH into the skin, so contact is made before the settle
+            down = self.ik.solve(target.with_position(target.position + LANDING_DEPTH * target.z_axis), cand.q,
+                                 max_iters=self.config_iterations, dt=0.1)
+            legs = (path[0], path[1]), (path[1], path[2]), (path[2], down.q if down.converged else cand.q)
+            unstable = False
+            for (qa, qb), (p0, p1) in zip(legs, ((1.0, 0.0), (0.0, 0.0), (0.0, 1.0))):
+                unstable = self._follow(np.stack([qa, qb]), p0, p1, frame_quat)
+                if unstable:
+                    break
+            if not unstable:
+                unstable, lost = self._trajectory(commanded, commanded, np.stack([cand.q, cand.q]))
+            failure = self._settled_failure(unstable)
+            if failure:
+                self._restore_valid()
+                out = self._result(commanded, failure, cand, lost)
+                out.info["reconfiguration"] = {"planned": True, "failed": failure}
+                return out
+        self._commanded = commanded
+        self._reconfigurations += 1
+        self._save_valid()
+        out = self._result(commanded, "ok", cand, lost)
+        out.info["reconfigured"] = True
+        out.info["reconfiguration"] = {
+            "planned": True,
+            "lift_mm": lift * 1e3,
+            "time_s": float(self.data.time - t0),
+            "path": path.tolist(),
+            "joint7_room_deg": (float(np.rad2deg(room_now)), float(np.rad2deg(joint7_room(cand.q, self._limits)))),
+        }
+        return out
+
+    def _air_path_clear(self, qa: np.ndarray, qb: np.ndarray) -> bool:
+        """Whether the straight joint path ``qa -> qb`` keeps the arm collision-free and the
+        probe face (centre and both ends of the array) ``AIR_CLEARANCE`` above the skin,
+        sampled every ``AIR_SAMPLE`` rad of the largest joint change."""
+        for q in linear_path(qa, qb, AIR_SAMPLE):
+            if self._collides(q):
+                return False
+            d = self._check_data
+            p = d.site_xpos[self.ctrl.site]
+            r = d.site_xmat[self.ctrl.site].reshape(3, 3)
+            for point in FACE_POINTS:
+                x = p + r @ point
+                if x[2] - self.fast.height(float(x[0]), float(x[1])) < AIR_CLEARANCE:
+                    return False
+        return True
+
+    def _follow(self, knots: np.ndarray, press_from: float, press_to: float, frame_quat: np.ndarray) -> bool:
+        """Follow the straight joint path ``knots[0] -> knots[-1]`` (minimum jerk) off the skin.
+
+        Joint servo references as in :meth:`_trajectory`; the Cartesian references sit on the
+        forward kinematics of the joint reference (so they only damp deviations from the
+        path), the surface frame ``frame_quat`` orients the normal axis, whose press is
+        ramped from ``press_from`` to ``press_to`` times ``press_force``. Duration: the
+        peak joint speed ``1.875 |dq| / T`` is ``air_speed_fraction`` of the published speed.
+        and the probe face's peak speed at most ``AIR_FACE_SPEED``; the damping feedforward
+        uses the Jacobian along the path. Returns whether the simulation became unstable.
+        """
+        m, d, ctrl, every = self.model, self.data, self.ctrl, self.ref_every
+        dt = m.opt.timestep
+        qa, qb = knots[0], knots[-1]
+        slope = qb - qa
+        check, site = self._check_data, ctrl.site
+        self._site_jacobian(qb)
+        travel = float(np.linalg.norm(check.site_xpos[site] - d.site_xpos[site]))
+        duration = max(
+            self.min_move_time,
+            1.875 * float(np.max(np.abs(slope) / JOINT_SPEEDS)) / self.air_speed_fraction,
+            1.875 * travel / AIR_FACE_SPEED,
+        )
+        n_move = max(every, int(round(duration / dt / every)) * every)
+        duration = n_move * dt
+        quat = np.empty(4)
+        run = longest = 0
+        for k in range(0, n_move, every):
+            s, sd, sdd = min_jerk((k + 0.5 * every) / n_move)
+            q_path = qa + s * slope
+            damp = self._damping_matrix(self._site_jacobian(q_path))  # also the path's kinematics in check
+            mujoco.mju_mat2Quat(quat, check.site_xmat[site])
+            ctrl.set_reference_fast(check.site_xpos[site].copy(), frame_quat, quat)
+            d.ctrl[ctrl.cart[2]] = -(press_from + s * (press_to - press_from)) * ctrl.press_depth
+            ctrl.set_joint_reference(q_path, (sd / duration) * slope, (sdd / duration**2) * slope, (sd / duration) * (damp @ slope))
+            run, longest = self._step_watching_contact(every, run, longest)
+            if self._violation is not None or self._unstable():
+                return True
+        return False
 
     # ------------------------------------------------------------------ internals -----
     @staticmethod
@@ -480,39 +679,115 @@ class IiwaBackend:
             return "unreachable"
         if not res.converged:
             return "joint_limit" if res.at_limit else "ik_not_converged"
-        if self._collides(res.q):
-            return "self_collision"
+        contact = self._contact_at(res.q)
+        if contact is not None:
+            return contact[0]
         return "ok"
 
     def _unstable(self) -> bool:
+        """Non-finite state or a MuJoCo bad-acceleration / velocity / position warning."""
         d = self.data
         if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
-            return True
-        if np.max(np.abs(d.qvel)) > self.max_joint_speed:
             return True
         w = d.warning
         return bool(w[mujoco.mjtWarning.mjWARN_BADQACC].number or w[mujoco.mjtWarning.mjWARN_BADQVEL].number
                     or w[mujoco.mjtWarning.mjWARN_BADQPOS].number)
 
     def _run(self, steps: int) -> tuple[bool, float]:
-        """Step the physics ``steps`` times watching the tip contact.
+        """Step the physics ``steps`` times watching the tip contact and the motion checks.
 
-        Returns (unstable, longest contact loss in s); contact is sampled every ``chunk`` steps.
+        Returns (stopped, longest contact loss in s): stopped when the state is unstable or
+        a check failed (``self._violation``); contact is sampled every ``chunk`` steps.
         """
         run, longest = self._step_watching_contact(steps, 0, 0)
-        return self._unstable(), longest * self.chunk * self.model.opt.timestep
+        return self._violation is not None or self._unstable(), longest * self.chunk * self.model.opt.timestep
 
     def _step_watching_contact(self, steps: int, run: int, longest: int) -> tuple[int, int]:
-        """``steps`` physics steps in chunks; (current, longest) runs of chunks without tip contact."""
-        m, d, ch, touch = self.model, self.data, self.chunk, self.ctrl.touch
+        """``steps`` physics steps in chunks, the motion checks after each; (current, longest)
+        runs of chunks without tip contact.
+
+        After every ``mj_step`` (``chunk`` = 1: every physics step): arm contacts (the
+        ``arm_contacts`` counter above ``tip_contacts``), the joint torques the actuators
+        produce, gravity included (``qfrc_actuator`` reaching a joint's ``actuatorfrcrange``
+        means the motors saturate), and the joint speeds against ``joint_speed_limits``
+        (a non-finite speed fails it too). The first failed check stops the stepping and
+        sets ``self._violation`` (:meth:`_classify_violation`).
+        """
+        m, d, ch = self.model, self.data, self.chunk
+        sd, touch, arm, tip = d.sensordata, self.ctrl.touch, self._arm_counter, self._tip_counter
+        qv, qf, vlim, tlim = d.qvel, d.qfrc_actuator, self._speed_limits, m.jnt_actfrcrange[:, 1]
+        rec = self._recording
         for _ in range(0, steps, ch):
+            if rec is not None:
+                rec["time"].append(d.time)
+                rec["qpos"].append(d.qpos.copy())
+                rec["qvel"].append(qv.copy())
             mujoco.mj_step(m, d, nstep=ch)
-            if d.sensordata[touch] <= 0.0:
+            self._steps += ch
+            if rec is not None:
+                rec["qvel_next"].append(qv.copy())
+                rec["qfrc_actuator"].append(qf.copy())
+            if sd[arm] > sd[tip] or (np.abs(qf) >= tlim).any() or not (np.abs(qv) <= vlim).all():
+                self._violation = self._classify_violation()
+                break
+            if sd[touch] <= 0.0:
                 run += 1
                 longest = max(longest, run)
             else:
                 run = 0
         return run, longest
+
+    def _classify_violation(self) -> dict[str, Any]:
+        """The failed motion check after the last physics step: status, detail, step, time.
+
+        In order: a non-finite state or a MuJoCo bad-state warning (MuJoCo then resets the
+        state itself; ``"unstable"``), an arm contact (``"self_collision"``
+        between two arm geoms, ``"collision"`` with the patient or the bed), a saturated
+        joint torque (``"torque_limit"``), a joint faster than its limit (``"joint_speed"``).
+        Contacts and torques are those of the state the step started from, speeds those it
+        ended with; ``step`` counts the move's physics steps from 0.
+        """
+        m, d = self.model, self.data
+        qv, qf = d.qvel, d.qfrc_actuator
+        tlim = m.jnt_actfrcrange[:, 1]
+        contact = robot_contact_status(m, d)
+        if self._unstable():  # non-finite, or MuJoCo reset a bad state (its warning is set)
+            status, detail = "unstable", "non-finite state or a MuJoCo bad-state warning"
+        elif contact is not None:
+            status, detail = contact
+        elif (np.abs(qf) >= tlim).any():
+            j = int(np.argmax(np.abs(qf) / tlim))
+            status, detail = "torque_limit", f"joint{j + 1} saturates at {abs(qf[j]):.1f} N m (limit {tlim[j]:.1f} N m)"
+        else:
+            j = int(np.argmax(np.abs(qv) / self._speed_limits))
+            status = "joint_speed"
+            detail = f"joint{j + 1} at {abs(qv[j]):.3f} rad/s (limit {self._speed_limits[j]:.3f} rad/s)"
+        return {"status": status, "detail": detail, "step": self._steps - self.chunk, "time_s": float(d.time)}
+
+    def _contact_at(self, q: np.ndarray) -> tuple[str, str] | None:
+        """Arm contact status (:func:`robot_contact_status`) at joints ``q`` (kinematics only)."""
+        d = self._check_data
+        d.qpos[self.ctrl.qadr] = q
+        mujoco.mj_kinematics(self.model, d)
+        mujoco.mj_collision(self.model, d)
+        return robot_contact_status(self.model, d)
+
+    # ------------------------------------------------------------------ recording -----
+    def start_recording(self) -> None:
+        """Record every physics step of the following reset/move calls (see :meth:`recorded`)."""
+        self._recording = {k: [] for k in ("time", "qpos", "qvel", "qvel_next", "qfrc_actuator")}
+
+    def recorded(self) -> dict[str, np.ndarray]:
+        """The physics steps recorded since :meth:`start_recording`, as arrays: ``time`` (s),
+        ``qpos``, ``qvel`` (the state a step started from), ``qvel_next`` (the velocity it
+        ended with) and ``qfrc_actuator`` (the joint torques the actuators produced during
+        it, gravity compensation included, after the joints' torque clamp)."""
+        if self._recording is None:
+            raise ConfigurationError("IiwaBackend.recorded: call start_recording() first")
+        return {k: np.array(v) for k, v in self._recording.items()}
+
+    def stop_recording(self) -> None:
+        self._recording = None
 
     def _probe_still(self) -> bool:
         """Probe face slower than ``settle_speed`` (m/s) and ``10 settle_speed`` (rad/s)."""
@@ -641,8 +916,10 @@ class IiwaBackend:
                 e_n = min(max(float(normal @ (site_pos - goal.position)) - lift1, -FLOAT_DOWN), FLOAT_UP)
                 ctrl.set_joint_reference(qb + e_n * dq_n)
             run, longest = self._step_watching_contact(every, run, longest)
+            if self._violation is not None:
+                break
             k += every
-        return self._unstable(), longest * ch * dt
+        return self._violation is not None or self._unstable(), longest * ch * dt
 
     def _result(self, commanded: ProbePose, status: str, res: IKResult, lost: float) -> MoveResult:
         mujoco.mj_forward(self.model, self.data)  # site pose, contacts and sensors of the final qpos
@@ -664,6 +941,10 @@ class IiwaBackend:
             "contact_lost_ms": float(lost * 1e3),
             "robot_status": status,
             "dynamics": self.dynamics,
+            "reconfigured": False,
+            "reconfigurations": self._reconfigurations,
+            "failure": dict(self._violation) if self._violation is not None and status != "ok" else None,
+            "physics_steps": self._steps,
         }
         return MoveResult(achieved, status, info)
 

@@ -185,6 +185,21 @@ def robot_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[str
     return [(model.geom(int(a)).name, model.geom(int(b)).name) for a, b in pairs[hit]]
 
 
+def robot_contact_status(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[str, str] | None:
+    """``("self_collision", detail)`` when two arm geoms touch, ``("collision", detail)`` when
+    an arm geom touches the patient or the bed, None without arm contacts (``detail`` names
+    the geoms, e.g. ``"link5_geom touches bed"``)."""
+    pairs = robot_contacts(model, data)
+    if not pairs:
+        return None
+    robot = {model.geom(int(g)).name for g in np.flatnonzero(model.geom_contype == 2)}
+    own = [p for p in pairs if p[0] in robot and p[1] in robot]
+    status, (a, b) = ("self_collision", own[0]) if own else ("collision", pairs[0])
+    if b in robot and a not in robot:
+        a, b = b, a
+    return status, f"{a} touches {b}"
+
+
 def min_jerk(t: float) -> tuple[float, float, float]:
     """Minimum-jerk profile ``s = 10 t^3 - 15 t^4 + 6 t^5`` and its first two derivatives (t in [0, 1])."""
     t = min(max(t, 0.0), 1.0)

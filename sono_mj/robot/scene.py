@@ -81,6 +81,8 @@ class SceneOptions:
         k_joint: stiffness of the joint trajectory servo (N m/rad).
         d_joint: gain of the joint velocity servo (N m s/rad).
         offscreen: size of the offscreen framebuffer (px).
+        obstacles: further boxes in the room, ``((centre xyz, half sizes xyz), ...)`` in world
+            metres (equipment beside the bed); they collide with the arm as the bed does.
     """
 
     timestep: float = 0.002
@@ -99,6 +101,7 @@ class SceneOptions:
     effective_mass: float = 3.0
     effective_inertia: float = 0.02
     offscreen: tuple[int, int] = (1280, 960)
+    obstacles: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
 
 
 def _strip(name: str) -> str:
@@ -175,10 +178,23 @@ def build_scene(
         spec.actuator(f"posture{i}").set_to_position(kp=opt.k_joint)
         spec.actuator(f"velocity{i}").set_to_velocity(kv=opt.d_joint)
 
-    # -- gravity compensation of the arm and probe (a passive force, as the iiwa's own)
+    # -- gravity compensation of the arm and probe, produced by the joint motors as on the
+    #    iiwa: routed through the actuators (actgravcomp), so the joints' actuatorfrcrange
+    #    clamps servo + impedance + gravity torque together at the published limits
     for body in spec.bodies:
         if body.name.startswith("link") or body.name == "probe":
             body.gravcomp = 1.0
+    for joint in spec.joints:
+        joint.actgravcomp = True
+
+    # -- contact counters for the along-the-motion checks: contacts of the whole arm
+    #    (subtree of the base, probe included) and of the probe tip; more of the first
+    #    than of the second means an arm geom touches something
+    found = [1, 0, 1]  # data="found" (number of matching contacts), no reduction, num=1
+    spec.add_sensor(name="arm_contacts", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                    objtype=mujoco.mjtObj.mjOBJ_XBODY, objname="base", intprm=found)
+    spec.add_sensor(name="tip_contacts", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                    objtype=mujoco.mjtObj.mjOBJ_GEOM, objname="probe_tip", intprm=found)
 
     # -- patient height field
     xs, ys, _ = surface.heightmap(resolution=opt.hfield_resolution)
@@ -208,6 +224,11 @@ def build_scene(
         name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.35, 1.0, 0.05], pos=[cx, cy + 0.25, bed_top - 0.05],
         rgba=[0.25, 0.4, 0.55, 1], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
     )
+    for i, (centre, half) in enumerate(opt.obstacles):
+        world.add_geom(
+            name=f"obstacle{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(centre),
+            rgba=[0.8, 0.2, 0.2, 1], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
+        )
     world.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
         pos=[cx, cy, min(bed_top - 0.6, float(base_pos[2]) - 0.01)], rgba=[0.55, 0.55, 0.55, 1],
