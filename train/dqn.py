@@ -54,6 +54,7 @@ import torch
 import torch.nn.functional as F
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
+from sono_mj.backends import use_headless_gl
 from sono_mj.seeding import derived_seed
 from train.checkpoint import (atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, load_trained_network, rng_state,
                               save_checkpoint, set_rng_state)
@@ -895,6 +896,7 @@ def train(cfg: Config) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    use_headless_gl()  # before mujoco is first imported (robot="iiwa"); a user's MUJOCO_GL stays
     args = vars(build_parser().parse_args(argv))
     explicit = {k: v for k, v in args.items() if v is not None}
     base = None
