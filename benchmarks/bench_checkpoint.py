@@ -106,7 +106,7 @@ def run(quick: bool = False) -> dict:
         figures["checkpoint_chunk_s"] = float(np.median(t_chunk))
         figures["checkpoint_chunk_gb"] = float(np.median(gb_chunk))
         figures["checkpoint_whole_over_chunk"] = figures["checkpoint_whole_s"] / float(np.median(t_chunk))
-        figures["checkpoint_disk_keep2_gb"] = _size_gb([p for p in chunks.iterdir() if p.suffix == ".npz"])
+        figures["checkpoint_disk_keep2_gb"] = _size_gb([f for p in chunks.iterdir() if not p.name.startswith(".") for f in p.iterdir()])
         figures["checkpoint_disk_keep2_whole_gb"] = 2 * figures["checkpoint_whole_gb"]
         # the last checkpoint restores the memory exactly
         back = ReplayMemory.load(root / "ck10")

@@ -111,7 +111,7 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
     for run in ("full", "half"):
         ckpts = tmp_path / run / "checkpoints"
         assert sorted(p.name for p in (latest_checkpoint(tmp_path / run) / "replay").iterdir()) == ["meta.json"]
-        assert any((ckpts / "replay_chunks").glob("chunk_*.npz"))
+        assert any((ckpts / "replay_chunks").glob("chunk_*"))
     for name in replay_a._ARRAYS:
         np.testing.assert_array_equal(getattr(replay_a, name), getattr(replay_b, name), err_msg=name)
     np.testing.assert_array_equal(replay_a.head, replay_b.head)

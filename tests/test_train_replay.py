@@ -217,3 +217,12 @@ def test_chunked_saves_write_only_new_slots_and_restore_exactly(tmp_path) -> Non
     info = old.save_chunks(tmp_path / "ck5", chunks)
     assert info["chunk_slots"] == 2 * 50 and info["chunks"] == 1
     _assert_same(ReplayMemory.load(tmp_path / "ck5"), _snapshot(mem))
+    # a chunk of the first chunked runs (one .npz file) loads too
+    import json
+
+    meta = json.loads((tmp_path / "ck5" / "meta.json").read_text())
+    (only,) = meta["chunks"]
+    np.savez(chunks / "chunk_000099.npz", **{f.name[: -len(".npy")]: np.load(f) for f in (chunks / only).iterdir()})
+    meta["chunks"] = ["chunk_000099.npz"]
+    (tmp_path / "ck5" / "meta.json").write_text(json.dumps(meta))
+    _assert_same(ReplayMemory.load(tmp_path / "ck5"), _snapshot(mem))

@@ -39,15 +39,17 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
 
-#: Name of a chunk file written by :meth:`ReplayMemory.save_chunks`.
-CHUNK_NAME = re.compile(r"^chunk_(\d+)\.npz$")
+#: Name of a chunk written by :meth:`ReplayMemory.save_chunks`: a directory of ``.npy``
+#: files (``chunk_<n>``; ``chunk_<n>.npz``, one zip, from the first chunked runs, still loads).
+CHUNK_NAME = re.compile(r"^chunk_(\d+)(\.npz)?$")
 
 
 def _fsync(path: Path) -> None:
@@ -338,9 +340,11 @@ class ReplayMemory:
 
     def save_chunks(self, directory: str | Path, chunk_dir: str | Path) -> dict[str, int]:
         """Write the slots written since the last call (or since the memory was made or
-        loaded) as a new chunk file ``chunk_<n>.npz`` in ``chunk_dir``, and the manifest
-        ``meta.json`` (counters, sampling generator, chunk files oldest first, ``chunk_dir``
-        relative to ``directory``) into ``directory``. Both are fsynced; the chunk is
+        loaded) as a new chunk ``chunk_<n>/`` in ``chunk_dir`` (``segments.npy`` and one
+        ``<array>.<k>.npy`` per array and segment: plain ``.npy`` files written straight
+        from the memory's contiguous slices, no copy, no checksum pass), and the manifest
+        ``meta.json`` (counters, sampling generator, chunks oldest first, ``chunk_dir``
+        relative to ``directory``) into ``directory``. Everything is fsynced; the chunk is
         written under a temporary name and renamed. Returns ``{"chunk_bytes",
         "chunk_slots", "chunks"}`` (size and slots of the new chunk, chunks named)."""
         directory, chunk_dir = Path(directory), Path(chunk_dir)
@@ -351,19 +355,24 @@ class ReplayMemory:
         chunk_bytes = 0
         if len(segments):
             taken = [int(m.group(1)) for m in (CHUNK_NAME.match(p.name) for p in chunk_dir.iterdir()) if m]
-            name = f"chunk_{max(taken, default=-1) + 1:06d}.npz"
+            name = f"chunk_{max(taken, default=-1) + 1:06d}"
             arrays = {"segments": segments}
             for k, (s, first, n) in enumerate(segments):
                 for field in self._ARRAYS:  # contiguous views: nothing is copied
                     arrays[f"{field}.{k}"] = getattr(self, field)[s, first : first + n]
             tmp = chunk_dir / f".{name}.tmp-{os.getpid()}"
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir()
+            for key, array in arrays.items():
+                with open(tmp / f"{key}.npy", "wb") as fh:
+                    np.save(fh, array, allow_pickle=False)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                chunk_bytes += (tmp / f"{key}.npy").stat().st_size
+            _fsync(tmp)
             os.replace(tmp, chunk_dir / name)
             _fsync(chunk_dir)
-            chunk_bytes = (chunk_dir / name).stat().st_size
             chunks.append((name, segments))
         chunks = self._needed_chunks(chunks)
         meta = {**self.state_dict(), "chunk_dir": os.path.relpath(chunk_dir, directory), "chunks": [n for n, _ in chunks]}
@@ -415,14 +424,21 @@ class ReplayMemory:
             path = chunk_dir / name
             if not path.exists():
                 raise FileNotFoundError(f"{directory / 'meta.json'}: replay chunk {path} is missing")
-            with np.load(path, allow_pickle=False) as chunk:
-                segments = chunk["segments"]
-                for k, (s, first, n) in enumerate(segments):
-                    for field in cls._ARRAYS:
-                        getattr(mem, field)[s, first : first + n] = chunk[f"{field}.{k}"]
-                mem._chunks.append((name, segments))
+            if path.suffix == ".npz":
+                with np.load(path, allow_pickle=False) as archive:
+                    segments = mem._apply_chunk(lambda key: archive[key], archive["segments"])
+            else:
+                segments = mem._apply_chunk(lambda key: np.load(path / f"{key}.npy", allow_pickle=False),
+                                            np.load(path / "segments.npy", allow_pickle=False))
+            mem._chunks.append((name, segments))
         mem._set_counters(meta)
         return mem
+
+    def _apply_chunk(self, read: Callable[[str], np.ndarray], segments: np.ndarray) -> np.ndarray:
+        for k, (s, first, n) in enumerate(segments):
+            for field in self._ARRAYS:
+                getattr(self, field)[s, first : first + n] = read(f"{field}.{k}")
+        return segments
 
 
 def referenced_chunks(manifests: Iterable[str | Path]) -> set[Path]:
@@ -451,6 +467,9 @@ def remove_unreferenced_chunks(chunk_dir: str | Path, manifests: Iterable[str | 
     for path in chunk_dir.iterdir():
         stale_tmp = path.name.startswith(".chunk_") and f".tmp-{os.getpid()}" not in path.name
         if (CHUNK_NAME.match(path.name) and path.resolve() not in keep) or stale_tmp:
-            path.unlink(missing_ok=True)
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
             removed += 1
     return removed
