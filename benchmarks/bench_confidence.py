@@ -10,7 +10,13 @@ second core cold after MONAI's 0.1 s), then ours again without reuse of the map
 is ``monai_ms / confidence_ms``, ``confidence_speedup_after_monai_*`` the cold ratio;
 the SuperLU reference in a loop of its own; the one-off set-up time per shape; and the
 largest |ours - MONAI| seen. Nothing is cached between calls but the per-shape set-up
-(``_last``, the repeated-image shortcut, is cleared).
+(``_last``, the repeated-image shortcut, is cleared). The one-off function
+:func:`sono_mj.confidence.confidence_map` (what a user tries first; it caches the
+per-shape set-up across calls) is timed in a loop of its own that alternates it, image
+by image, with the stream solver: ``confidence_one_off_ms_*`` and
+``confidence_stream_ms_*`` from that loop, ``one_off_ratio_*`` = one-off / stream
+(1.0: no cost for the one-off form), ``confidence_one_off_first_ms_*`` its first call
+at a shape (the set-up it then keeps).
 ``python -m benchmarks.bench_confidence [--quick]`` prints the JSON.
 """
 
@@ -56,14 +62,13 @@ def _loop(fn, images) -> list[float]:
 def run(quick: bool = False) -> dict:
     from monai.data import UltrasoundConfidenceMap
 
-    from sono_mj.confidence import ConfidenceMapSolver
+    from sono_mj.confidence import ConfidenceMapSolver, confidence_map
 
     repeats = {150: 5, 300: 3} if quick else {150: 25, 300: 9}
     rng = np.random.default_rng(0)
     monai = UltrasoundConfidenceMap(alpha=2.0, beta=90.0, gamma=0.05, mode="B", sink_mode="all")
     ours = ConfidenceMapSolver()
-    reference = ConfidenceMapSolver()
-    reference.backend = "superlu"
+    reference = ConfidenceMapSolver(backend="superlu")
     out: dict = {"confidence_backend": ours.backend}
     for n, reps in repeats.items():
         images = [_bone_like((n, n), rng) for _ in range(reps + 1)]
@@ -90,6 +95,18 @@ def run(quick: bool = False) -> dict:
             ours._last = None
             diff = max(diff, float(np.abs(a - b).max()))
         t_ref = _loop(reference, images)
+        t = time.perf_counter()
+        confidence_map(images[0])  # the one-off's first call at this shape: its set-up
+        out[f"confidence_one_off_first_ms_{n}"] = round((time.perf_counter() - t) * 1e3, 1)
+        t_one, t_stream = [], []
+        for img in images:  # alternated, so that both see the same moments of the machine
+            t = time.perf_counter()
+            confidence_map(img)
+            t_one.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            ours(img)
+            t_stream.append(time.perf_counter() - t)
+            ours._last = None
         out[f"confidence_ms_{n}"] = _median_ms(t_ours)
         out[f"confidence_after_monai_ms_{n}"] = _median_ms(t_after)
         out[f"confidence_superlu_ms_{n}"] = _median_ms(t_ref)
@@ -97,6 +114,9 @@ def run(quick: bool = False) -> dict:
         out[f"confidence_speedup_{n}"] = round(float(np.median(t_monai) / np.median(t_ours)), 1)
         out[f"confidence_speedup_after_monai_{n}"] = round(float(np.median(t_monai) / np.median(t_after)), 1)
         out[f"confidence_max_abs_diff_{n}"] = float(f"{diff:.3g}")
+        out[f"confidence_one_off_ms_{n}"] = _median_ms(t_one)
+        out[f"confidence_stream_ms_{n}"] = _median_ms(t_stream)
+        out[f"one_off_ratio_{n}"] = round(float(np.median(t_one) / np.median(t_stream)), 2)
     return out
 
 

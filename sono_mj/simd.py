@@ -25,7 +25,7 @@ ones). Four lanes rather than eight: the columns are short, so the tails would g
 **Checked mode.** With the environment variable ``SONO_MJ_CHECKED=1`` set before this
 module is imported, :func:`vload`, :func:`vstore`, :func:`ld` and :func:`st` check that
 the elements ``idx .. idx + k - 1`` they touch (``k`` = :data:`LANES` or 1) lie in
-``0 .. arr.size - 1`` and raise :class:`IndexError` naming the offset and the size
+``0 .. arr.size - 1`` and raise :class:`IndexError` with ``idx``, ``k`` and the size
 instead of reading or writing outside the array; :data:`JIT_OPTIONS`, which every kernel
 built on these functions passes to ``numba.njit``, then also turns on numba's own bounds
 checks of ``a[i]`` and turns off the on-disk cache (a cached unchecked build would be
@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
@@ -273,14 +274,17 @@ def st(typingctx, arr, idx, x):
 if CHECKED:
     _vload_unchecked, _vstore_unchecked, _ld_unchecked, _st_unchecked = vload, vstore, ld, st
 
+    @njit
+    def _out_of_range(idx, k, size):
+        """Raise the IndexError (a call of its own: the message is built only here)."""
+        raise IndexError("sono_mj.simd (SONO_MJ_CHECKED): elements (first, count) outside the array (size):", idx, k,
+                         size)
+
     @njit(inline="always")
     def _check_range(arr, idx, k):
         """Raise IndexError unless ``arr`` has elements ``idx .. idx + k - 1``."""
         if idx < 0 or idx + k > arr.size:
-            raise IndexError(
-                "sono_mj.simd (SONO_MJ_CHECKED): elements " + str(idx) + " .. " + str(idx + k - 1)
-                + " outside an array of " + str(arr.size)
-            )
+            _out_of_range(np.int64(idx), np.int64(k), np.int64(arr.size))
 
     @njit(inline="always")
     def vload(arr, idx):  # noqa: F811 - the checked variant

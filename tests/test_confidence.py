@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib.util
 import pickle
 import warnings
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -40,12 +39,6 @@ HAVE_NUMBA = _numba_importable()
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not importable (the superlu path is tested)")
 
 TOL = 1e-4
-PLUS = (
-    Path(__file__).resolve().parents[1]
-    / "data"
-    / "plus_spine_phantom"
-    / "SpinePhantomFreehandReconstructed.mha"
-)
 
 
 _MONAI_MAPS: dict = {}
@@ -171,12 +164,10 @@ def test_float_input_matches_the_references(reference, solver):
 
 
 @pytest.fixture(scope="module")
-def plus_images() -> list[np.ndarray]:
-    if not PLUS.exists():
-        pytest.skip(f"PLUS volume not found at {PLUS}")
+def plus_images(plus_path) -> list[np.ndarray]:
     import sono_mj
 
-    volume = sono_mj.load_volume(PLUS, up="-z")
+    volume = sono_mj.load_volume(plus_path, up="-z")
     surface = sono_mj.extract_surface(volume)
     lo = volume.origin
     hi = volume.origin + (np.array(volume.data.shape) - 1) * volume.spacing
