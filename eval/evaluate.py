@@ -40,9 +40,12 @@ from sono_mj.exceptions import SonoMJError
 from sono_mj.imaging import IMAGE_SHAPE, sample_image
 from sono_mj.pose import ProbePose
 from sono_mj.seeding import derived_seed
+from sono_mj.task import TaskConfig
 from sono_mj.volume import Volume
 
 ENV_ID = "SonoMJ/ProbeNav-v0"
+#: The success criterion (the one definition: :meth:`sono_mj.task.TaskConfig.succeeded`).
+SUCCESS = TaskConfig()
 
 #: The paper's Table I (Li et al., ICRA 2021), for reference beside our rows:
 #: (delta d + delta theta, position mm, orientation deg, SSIM, success, steps), mean and std.
@@ -283,7 +286,7 @@ def evaluate(
         "cases": len(cases),
         "max_steps": max_steps,
         "termination": "test-time: step size reduced to 0, out of patient, max_steps",
-        "success": "final position error < 10 mm and orientation error < 10 deg (achieved pose)",
+        "success": f"final position and orientation errors {SUCCESS.success_rule()} (achieved pose)",
         "ssim_image_shape": list(IMAGE_SHAPE),
         "env_kwargs": {k: (list(v) if isinstance(v, tuple) else v) for k, v in (env_kwargs or {}).items()},
         "start_seeds": [c.seed for c in cases],
@@ -336,7 +339,7 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
         "",
         f"Test split of the {p['data']}, {len(p['volumes'])} volumes x {p['cases_per_volume']} seeded starts = "
         f"{p['cases']} cases (seed {p['seed']}); robot: `{p['robot']}`; test-time termination, at most "
-        f"{p['max_steps']} steps. Errors from the achieved probe pose; success: < 10 mm and < 10°; "
+        f"{p['max_steps']} steps. Errors from the achieved probe pose; success: {SUCCESS.success_rule()}; "
         "mean ± sample standard deviation over the cases.",
         "",
         HEADER,
@@ -369,7 +372,7 @@ def merged_table(tables: Sequence[dict[str, Any]], paper_reference: bool = True)
         "# Probe navigation towards the standard plane (Table I)",
         "",
         "Per setting: its test split, seeded starts, test-time termination; errors from the achieved "
-        "probe pose; success: < 10 mm and < 10°; mean ± sample standard deviation over the cases.",
+        f"probe pose; success: {SUCCESS.success_rule()}; mean ± sample standard deviation over the cases.",
         "",
         "| Setting | " + HEADER[2:],
         "| --- " + RULE,

@@ -35,8 +35,7 @@ from matplotlib.patches import Rectangle
 
 from sono_mj.imaging import ProbeGeometry, pixel_positions
 from sono_mj.pose import ProbePose
-from sono_mj.task import TaskConfig
-from sono_mj.task import ACTION_NAMES
+from sono_mj.task import ACTION_NAMES, TaskConfig
 
 #: Colours (RGB in [0, 1]).
 SKIN = (0.98, 0.55, 0.45)  # salmon, as in the paper
@@ -334,13 +333,14 @@ class RolloutFigure:
 
     @staticmethod
     def _readout_text(view: StepView) -> str:
-        success = TaskConfig().succeeded(view.position_error_mm, view.orientation_error_deg)
+        task = TaskConfig()
+        success = task.succeeded(view.position_error_mm, view.orientation_error_deg)
         lines = [
             f"step {view.step:<4d} {view.event}",
             f"error     {view.position_error_mm:6.2f} mm  {view.orientation_error_deg:6.2f} deg",
             f"step size {view.step_size_mm:3.0f} mm / {view.step_size_deg:.0f} deg",
             f"tilt      {view.tilt_deg:6.2f} deg",
-            f"< 10 mm and < 10 deg: {'yes' if success else 'no'}",
+            f"{task.success_rule()}: {'yes' if success else 'no'}",
         ]
         extra = [f"{key} {value}" for key, value in (view.extra or {}).items()]
         if extra:

@@ -98,6 +98,10 @@ class TaskConfig:
         """The paper's success criterion: final error < 10 mm and < 10 deg."""
         return bool(position_error_mm < self.success_mm and orientation_error_deg < self.success_deg)
 
+    def success_rule(self) -> str:
+        """:meth:`succeeded` in words, for tables and panels: ``"< 10 mm and < 10 deg"``."""
+        return f"< {self.success_mm:g} mm and < {self.success_deg:g} deg"
+
     def __post_init__(self) -> None:
         if self.mode not in ("train", "test"):
             raise ConfigurationError(f"task mode must be 'train' or 'test', got {self.mode!r}")
