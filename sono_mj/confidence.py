@@ -479,6 +479,7 @@ class ConfidenceMapSolver:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.requested_backend = state.get("requested_backend", state.get("backend", "multifrontal"))
         self.backend = _resolve_backend(self.requested_backend)  # what works in this process
 
     def _system(self, shape: tuple[int, int]) -> _GridSystem:

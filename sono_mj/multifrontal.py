@@ -49,6 +49,10 @@ for four columns). The extend-add scatters entry by entry through the relative
 indices (cheaper, measured, than adding the runs of consecutive positions as vector
 pieces at these sizes).
 
+Checking. Every compiled function here takes :data:`sono_mj.simd.JIT_OPTIONS`: with
+``SONO_MJ_CHECKED=1`` each load and store is bounds-checked and raises IndexError (see
+:mod:`sono_mj.simd`); by default they are bare and the builds are cached on disk.
+
 Threads. Under a root with two children (nested dissection's top separator) the two
 subtrees share nothing until the root: the first is factored (and swept) on a worker
 thread while the caller does the second, each on its own stack; the root is assembled

@@ -393,6 +393,9 @@ def test_one_off_calls_reuse_the_per_shape_analysis(monkeypatch):
     """confidence_map() builds each shape's system once (at most four shapes kept) and
     gives what a fresh solver gives, for any parameters."""
     monkeypatch.setattr(confidence, "_ONE_OFF_SYSTEMS", confidence.OrderedDict())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        confidence.compiled_kernels()  # its self-check builds systems of its own: before counting
     builds = []
     real_build = confidence._GridSystem.build.__func__
 
