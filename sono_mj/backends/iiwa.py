@@ -202,6 +202,7 @@ class IiwaBackend:
         if limits.shape != (len(JOINT_NAMES),) or not np.all(limits > 0):
             raise ConfigurationError(f"joint_speed_limits must be 7 positive speeds (rad/s), got {joint_speed_limits!r}")
         self._speed_limits = limits.copy()
+        self._speed_weight = np.diag(1.0 / limits**2)
         self._recording: dict[str, list] | None = None
         self._violation: dict[str, Any] | None = None
         self._steps = 0
@@ -711,11 +712,15 @@ class IiwaBackend:
         produce, gravity included (``qfrc_actuator`` reaching a joint's ``actuatorfrcrange``
         means the motors saturate), and the joint speeds against ``joint_speed_limits``
         (a non-finite speed fails it too). The first failed check stops the stepping and
-        sets ``self._violation`` (:meth:`_classify_violation`).
+        sets ``self._violation`` (:meth:`_classify_violation`). A cheap screen runs first:
+        ``sum_i (v_i / v_max,i)^2 >= 1`` and ``sum_i (tau_i / tau_max,i)^2 >= 1`` hold whenever
+        one joint is at or beyond its limit (two C calls, ``mju_mulVecMatVec``); only then
+        are the per-joint limits compared.
         """
         m, d, ch = self.model, self.data, self.chunk
         sd, touch, arm, tip = d.sensordata, self.ctrl.touch, self._arm_counter, self._tip_counter
         qv, qf, vlim, tlim = d.qvel, d.qfrc_actuator, self._speed_limits, m.jnt_actfrcrange[:, 1]
+        quad, wv, wt = mujoco.mju_mulVecMatVec, self._speed_weight, np.diag(1.0 / tlim**2)
         rec = self._recording
         for _ in range(0, steps, ch):
             if rec is not None:
@@ -727,7 +732,9 @@ class IiwaBackend:
             if rec is not None:
                 rec["qvel_next"].append(qv.copy())
                 rec["qfrc_actuator"].append(qf.copy())
-            if sd[arm] > sd[tip] or (np.abs(qf) >= tlim).any() or not (np.abs(qv) <= vlim).all():
+            if (sd[arm] > sd[tip] or not quad(qf, wt, qf) < 1.0 or not quad(qv, wv, qv) < 1.0) and (
+                sd[arm] > sd[tip] or (np.abs(qf) >= tlim).any() or not (np.abs(qv) <= vlim).all()
+            ):
                 self._violation = self._classify_violation()
                 break
             if sd[touch] <= 0.0:
