@@ -7,6 +7,10 @@ analytic curved back of the tests (1 mm voxels, 110 x 150 mm):
 * ``robot_action_ms_dynamic``: IK + physics move + settle + FK (the default controller);
 * ``robot_action_ms_kinematic``: IK + FK only (``robot="iiwa-kinematic"``);
 * ``robot_action_ms_none``: the exact backend, same commanded poses;
+* ``robot_action_ratio_dynamic_to_none``: the two medians' ratio (same run);
+* ``robot_action_cpu_ms_dynamic``: median process CPU time per dynamic action (less
+  sensitive than wall time to other jobs on the machine);
+* ``robot_reconfigurations``: reconfigurations among the dynamic actions;
 * ``robot_ik_ms_per_target`` and ``robot_ik_iterations``: mink IK alone per commanded pose;
 * ``robot_mj_step_us``: one physics step of the scene with the probe in contact;
 * ``robot_sim_steps_per_action``: physics steps per dynamic action;
@@ -82,29 +86,35 @@ def run(quick: bool = False) -> dict:
         backend = dynamic if name == "iiwa" else make_backend(name)
         if name != "iiwa":
             backend.load(volume, surface)
-        times, tang, deg, force, steps = [], [], [], [], []
+        times, cpu, tang, deg, force, steps, reconfigured = [], [], [], [], [], [], 0
         for start, seq in episodes:
             backend.reset(start, rng)
             for commanded in seq:
                 t_before = backend.data.time if name == "iiwa" else 0.0
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 result = backend.move(commanded)
                 times.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
                 if name == "iiwa":
                     steps.append(round((backend.data.time - t_before) / backend.model.opt.timestep))
                     tang.append(result.info["tangential_error_mm"])
                     deg.append(result.info["tracking_error_deg"])
                     force.append(abs(result.info["contact_force"] - 5.0))
+                    reconfigured += bool(result.info.get("reconfigured"))
         key = {"iiwa": "dynamic", "iiwa-kinematic": "kinematic", "none": "none"}[name]
         out[f"robot_action_ms_{key}"] = _median_ms(times)
         if name == "iiwa":
             out["robot_action_ms_dynamic_p90"] = round(float(np.percentile(times, 90)) * 1e3, 3)
+            out["robot_action_cpu_ms_dynamic"] = _median_ms(cpu)
+            out["robot_reconfigurations"] = reconfigured
             out["robot_sim_steps_per_action"] = int(np.median(steps))
             out["robot_tangential_error_mm_median"] = round(float(np.median(tang)), 4)
             out["robot_tangential_error_mm_max"] = round(float(np.max(tang)), 4)
             out["robot_orientation_error_deg_max"] = round(float(np.max(deg)), 4)
             out["robot_force_error_n_max"] = round(float(np.max(force)), 4)
             out["robot_actions"] = len(times)
+
+    out["robot_action_ratio_dynamic_to_none"] = round(out["robot_action_ms_dynamic"] / max(out["robot_action_ms_none"], 1e-6), 1)
 
     # IK alone, from the settled joints of each commanded pose's predecessor
     ik, ctrl = dynamic.ik, dynamic.ctrl
