@@ -140,7 +140,7 @@ class Config:
     checkpoint_interval: int = _arg(20_000, "interaction steps (and pre-training updates x train_frequency) between checkpoints")
     checkpoint_keep: int = _arg(2, "complete checkpoints kept")
     log_interval: int = _arg(100, "training steps between TensorBoard loss scalars")
-    eval_episodes: int = _arg(24, "episodes per policy in the final evaluation (0: none)")
+    eval_episodes: int = _arg(24, "cases per policy in the final evaluation on training volumes: ceil(N / 3) volumes x 3 seeded starts (0: none)")
     eval_pretrained: bool = _arg(False, "also evaluate the greedy policy right after pre-training")
     progress: bool = _arg(True, "tqdm progress bars")
 
