@@ -350,7 +350,8 @@ def test_compiled_solver_falls_back_to_superlu_with_one_warning(monkeypatch):
         b = ConfidenceMapSolver(backend="multifrontal")
         one_off = confidence_map(img)
     assert len([w for w in record if issubclass(w.category, RuntimeWarning)]) == 1
-    assert "differs from SuperLU's by 0.5" in str(record[0].message)
+    # the cause: the failed self-check, or (numba hidden) the failed import before it
+    assert ("differs from SuperLU's by 0.5" if HAVE_NUMBA else "ModuleNotFoundError") in str(record[0].message)
     assert a.backend == b.backend == "superlu" and a.requested_backend == "multifrontal"
     np.testing.assert_allclose(a(img), equations_map(img), atol=1e-10)
     np.testing.assert_allclose(one_off, equations_map(img), atol=1e-10)
