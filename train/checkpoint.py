@@ -32,25 +32,12 @@ import numpy as np
 import torch
 
 from sono_mj.exceptions import ConfigurationError
-from train.replay import ReplayMemory, remove_unreferenced_chunks
+from train.replay import ReplayMemory, fsync_path, remove_unreferenced_chunks
 from train.sononet import SonoNet16
 
 LATEST = "latest"
 #: Directory (under ``<run>/checkpoints``) of the replay memory's chunk files.
 CHUNKS = "replay_chunks"
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -63,7 +50,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_path(path.parent)
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
@@ -115,7 +102,7 @@ def save_checkpoint(run_dir: str | Path, name: str, state: dict, replay: ReplayM
         os.fsync(fh.fileno())
     if replay is not None:
         replay.save_chunks(tmp / "replay", root / CHUNKS)  # fsyncs the chunk and the manifest
-    _fsync_dir(tmp)
+    fsync_path(tmp)
     if final.exists():  # same name written again (e.g. a resumed run ending at the same step)
         old = root / f".old-{name}-{os.getpid()}"
         os.replace(final, old)
@@ -123,7 +110,7 @@ def save_checkpoint(run_dir: str | Path, name: str, state: dict, replay: ReplayM
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, final)
-    _fsync_dir(root)
+    fsync_path(root)
     atomic_write_bytes(root / LATEST, name.encode())
     complete = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and p.name != CHUNKS)
     for old in complete[:-keep] if keep > 0 else []:

@@ -52,8 +52,13 @@ import numpy as np
 CHUNK_NAME = re.compile(r"^chunk_(\d+)(\.npz)?$")
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
+def fsync_path(path: Path) -> None:
+    """Flush a file or directory to disk, best effort (some file systems refuse to open
+    or fsync a directory: nothing more can be done there)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
     try:
         os.fsync(fd)
     except OSError:
@@ -370,9 +375,9 @@ class ReplayMemory:
                     fh.flush()
                     os.fsync(fh.fileno())
                 chunk_bytes += (tmp / f"{key}.npy").stat().st_size
-            _fsync(tmp)
+            fsync_path(tmp)
             os.replace(tmp, chunk_dir / name)
-            _fsync(chunk_dir)
+            fsync_path(chunk_dir)
             chunks.append((name, segments))
         chunks = self._needed_chunks(chunks)
         meta = {**self.state_dict(), "chunk_dir": os.path.relpath(chunk_dir, directory), "chunks": [n for n, _ in chunks]}
