@@ -228,11 +228,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     shape = tuple(args.image_shape)
-    make = lambda split, extra={}: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
-                                            image_shape=shape, mode="train", **extra)
+    make = lambda split, **extra: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
+                                           image_shape=shape, mode="train", **extra)
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
-    train_env, test_env = make("train", {"extra_patients": args.extra_patients, "extra_scans": args.extra_scans}), make("test")
+    train_env, test_env = make("train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make("test")
     data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
