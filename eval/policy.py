@@ -96,7 +96,7 @@ class QNetworkPolicy:
 
 # -- checkpoints ------------------------------------------------------------------------
 #: Environment settings of a run that a checkpoint's policy needs (the rest stay the table's).
-_ENV_SETTINGS = ("image_shape", "frame_stack", "probe")
+_ENV_SETTINGS = ("image_shape", "frame_stack", "probe", "action_code")
 
 
 def load_checkpoint_policy(path: str | Path, label: str | None = None, device: str = "cpu", threads: int | None = 1) -> QNetworkPolicy:

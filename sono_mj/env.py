@@ -70,6 +70,13 @@ class ProbeNavEnv(gym.Env):
         probe: ``"linear"`` (the paper's rectangular image) or ``"convex"``.
         image_shape: (rows, columns) of each frame.
         frame_stack: frames stacked in the observation (the paper: 4).
+        action_code: each frame gets one extra top row that carries the action which
+            produced it (see :func:`coded_frame`), so the observation holds the agent's
+            last ``frame_stack`` actions beside the images. Off in the paper. Why: the
+            patient's back is nearly mirror-symmetric, and mirrored poses give the same
+            image while probe-centric moves mirror (``+x'`` <-> ``-x'``, ``+rz`` <-> ``-rz``),
+            so images alone cannot say which way an out-of-plane move or a turn goes
+            (docs/training.md); the images *and* the move that changed them can.
         max_steps: episode length limit (the paper: 120).
         task_options: overrides of :class:`~sono_mj.task.TaskConfig` fields.
         render_mode: ``"rgb_array"``: the ultrasound image, beside the 3-D scene when the
@@ -96,6 +103,7 @@ class ProbeNavEnv(gym.Env):
         probe_options: dict[str, Any] | None = None,
         image_shape: tuple[int, int] = IMAGE_SHAPE,
         frame_stack: int = 4,
+        action_code: bool = False,
         max_steps: int = 120,
         task_options: dict[str, Any] | None = None,
         render_mode: str | None = None,
@@ -108,6 +116,7 @@ class ProbeNavEnv(gym.Env):
         self.task_config = TaskConfig(mode=mode, max_steps=max_steps, **(task_options or {}))
         self.probe = make_probe(probe, shape=tuple(image_shape), **(probe_options or {}))
         self.frame_stack = int(frame_stack)
+        self.action_code = bool(action_code)
 
         self._sources = list(volumes) if volumes is not None else default_volumes(setting, split, voxel_mm, cohort_seed, extra_patients, extra_scans)
         if not self._sources:
@@ -128,7 +137,9 @@ class ProbeNavEnv(gym.Env):
             self._confidence_solver = ConfidenceMapSolver(**(confidence_options or {}))
 
         h, w = self.probe.shape
-        self.observation_space = spaces.Box(0, 255, shape=(self.frame_stack, h, w), dtype=np.uint8)
+        if self.action_code and w < NUM_ACTIONS:
+            raise ConfigurationError(f"action_code needs images at least {NUM_ACTIONS} pixels wide, got image_shape {tuple(image_shape)}")
+        self.observation_space = spaces.Box(0, 255, shape=(self.frame_stack, h + int(self.action_code), w), dtype=np.uint8)
         self.action_space = spaces.Discrete(NUM_ACTIONS)
 
         self.volume: Volume | None = None
@@ -188,7 +199,7 @@ class ProbeNavEnv(gym.Env):
         self._confidence_value = self._confidence(self._image)
         self._frames.clear()
         for _ in range(self.frame_stack):
-            self._frames.append(self._image)
+            self._frames.append(self._frame(self._image, None))
         return self._observation(), self._info(result, event="reset", terms=(0.0, 0.0, 0.0))
 
     def step(self, action):
@@ -211,7 +222,7 @@ class ProbeNavEnv(gym.Env):
         nonzero = float(np.count_nonzero(image)) / image.size
         outcome = task.complete(proposal, result.achieved, result.ok, nonzero, delta_c)
         self._image, self._confidence_value = image, confidence
-        self._frames.append(image)
+        self._frames.append(self._frame(image, int(action)))
         info = self._info(result, outcome.event, (outcome.delta_d, outcome.delta_theta, outcome.delta_c))
         info["nonzero_fraction"] = nonzero
         info["step_reduced"] = outcome.step_reduced
@@ -262,6 +273,9 @@ class ProbeNavEnv(gym.Env):
             return None
         return float(self._confidence_solver.roi_mean(image))
 
+    def _frame(self, image: np.ndarray, action: int | None) -> np.ndarray:
+        return coded_frame(image, action) if self.action_code else image
+
     def _observation(self) -> np.ndarray:
         return np.stack(self._frames, axis=0)
 
@@ -291,3 +305,13 @@ class ProbeNavEnv(gym.Env):
         }
         info.update(result.info)
         return info
+
+
+def coded_frame(image: np.ndarray, action: int | None) -> np.ndarray:
+    """``image`` (h, w) under one code row: ``(h + 1, w)`` uint8 whose row 0 is zero except
+    255 at column ``action`` (the move that produced the image; all zero after a reset).
+    ``SonoNet16(action_code=True)`` (train/sononet.py) reads it back."""
+    code = np.zeros((1, image.shape[1]), dtype=np.uint8)
+    if action is not None:
+        code[0, int(action)] = 255
+    return np.concatenate([code, image], axis=0)

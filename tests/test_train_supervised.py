@@ -20,11 +20,15 @@ def test_action_metrics_match_hand_counts() -> None:
     scores[1, 4], scores[1, 6] = 1.0, 0.9  # expert 4, action 6 near-optimal
     scores[2, 0], scores[2, 3] = 1.0, 0.5  # expert 0; 3 improves but is not near-optimal
     scores[3, 8] = 1.0  # expert 8; 9 is its reverse
-    data = {"scores": scores, "expert": scores.argmax(1), "offset_mm": np.array([[0, 5, 0], [0, 20, 0], [0, 30, 0], [0, -60, 0]], np.float32)}
+    data = {"scores": scores, "expert": scores.argmax(1), "offset_mm": np.array([[0, 5, 0], [0, 20, 0], [0, 30, 0], [0, -60, 0]], np.float32),
+            "heading_deg": np.array([10.0, -100.0, 170.0, 90.0], np.float32)}
     m = action_metrics(np.array([2, 6, 3, 9]), data)
     assert m["accuracy"] == 0.25 and m["near_optimal"] == 0.5 and m["improving"] == 0.75 and m["opposite"] == 0.25
     assert m["by_dy_mm"][">50"] == {"states": 1, "accuracy": 0.0, "near_optimal": 0.0, "improving": 0.0, "opposite": 1.0}
     assert m["by_dy_mm"]["0-10"]["accuracy"] == 1.0
+    assert m["by_heading"]["aligned <45"]["states"] == 1 and m["by_heading"]["transverse 45-135"]["states"] == 2
+    assert m["by_heading"]["reversed >135"]["near_optimal"] == 0.0
+    assert m["far_by_heading"]["transverse 45-135"] == {"states": 1, "accuracy": 0.0, "near_optimal": 0.0, "improving": 0.0, "opposite": 1.0}
 
 
 @pytest.fixture(scope="module")

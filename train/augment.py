@@ -33,11 +33,15 @@ class Augmentation:
     contrast: float = 1.25
     speckle: float = 0.15
     shift: int = 2
+    code_rows: int = 0  # top rows that are not image (the env's action code): kept as they are
 
     def __call__(self, states: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         """Augment uint8 states ``(B, k, H, W)``; returns a new uint8 tensor."""
         if states.dtype != torch.uint8 or states.ndim != 4:
             raise ValueError(f"augmentation expects uint8 states (B, k, H, W), got {states.dtype} {tuple(states.shape)}")
+        if self.code_rows:
+            images = Augmentation(self.gain, self.contrast, self.speckle, self.shift)(states[:, :, self.code_rows:], rng)
+            return torch.cat([states[:, :, : self.code_rows], images], dim=2)
         b, _, h, w = states.shape
         x = states.float().div_(255.0)
         gain = np.exp(rng.uniform(-np.log(self.gain), np.log(self.gain), size=b))

@@ -201,4 +201,6 @@ def load_trained_network(path: str | Path, map_location: str | torch.device = "c
     if settings.get("image_shape") is not None:
         settings["image_shape"] = tuple(int(n) for n in settings["image_shape"])
     settings.setdefault("frame_stack", network.in_channels)
+    if network.action_code:  # the network reads the env's action-code row: the env must write it
+        settings["action_code"] = True
     return network.eval(), settings

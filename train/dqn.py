@@ -95,6 +95,7 @@ class Config:
     probe: str = _arg("linear", "probe model", choices=("linear", "convex"))
     image_shape: tuple[int, int] = _arg((150, 150), "image rows, columns", type=int, nargs=2)
     frame_stack: int = _arg(4, "frames stacked in a state")
+    action_code: bool = _arg(False, "each frame carries the move that produced it (sono_mj.env.coded_frame): images cannot tell mirrored moves apart")
     max_steps: int = _arg(120, "episode step limit")
     # -- network
     width: float = _arg(1.0, "SonoNet-16 channel multiplier")
@@ -217,6 +218,8 @@ def env_kwargs(cfg: Config, mode: str, num_envs: int = 1) -> dict[str, Any]:
         voxel_mm=cfg.voxel_mm, robot=cfg.robot, confidence=cfg.conf, mode=mode, probe=cfg.probe,
         image_shape=tuple(cfg.image_shape), frame_stack=cfg.frame_stack, max_steps=cfg.max_steps,
     )
+    if cfg.action_code:
+        kwargs["action_code"] = True
     if not cfg.volumes:
         for name in ("extra_patients", "extra_scans"):
             if getattr(cfg, name):
@@ -552,6 +555,8 @@ def protocol_evaluation(q_net: torch.nn.Module, cfg: Config, device: torch.devic
     from eval.policy import ExpertPolicy as ProtocolExpert, QNetworkPolicy, RandomPolicy as ProtocolRandom
 
     env_kwargs = {"image_shape": tuple(cfg.image_shape), "frame_stack": cfg.frame_stack, "probe": cfg.probe}
+    if cfg.action_code:
+        env_kwargs["action_code"] = True
     policies: list[tuple[Any, str, str]] = [(QNetworkPolicy(q_net, label="greedy", device=str(device), threads=None), "checkpoint", "training")]
     if baselines:
         policies += [(ProtocolRandom(label="random"), "random", "baseline"), (ProtocolExpert(label="expert"), "expert", "baseline")]
@@ -664,20 +669,22 @@ def train(cfg: Config) -> dict[str, Any]:
     # -- line 1-3 of Algorithm 1: environments, networks, memory
     envs = make_vector_env(cfg, mode="train")
     num_actions = int(envs.single_action_space.n)
-    q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm).to(device)
+    q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm,
+                      action_code=cfg.action_code).to(device)
     if cfg.channels_last:
         q_net.channels_last()
     target_net = copy.deepcopy(q_net).eval()
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.pretrain_lr)
     scaler = torch.amp.GradScaler(device.type) if cfg.amp == "fp16" else None
-    replay = ReplayMemory(cfg.buffer_size, tuple(cfg.image_shape), cfg.frame_stack, cfg.num_envs, seed=cfg.seed)
+    frame_shape = tuple(int(n) for n in envs.single_observation_space.shape[1:])  # image rows (+ the action code row)
+    replay = ReplayMemory(cfg.buffer_size, frame_shape, cfg.frame_stack, cfg.num_envs, seed=cfg.seed)
     act_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([2, cfg.seed])))
     aug_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, cfg.seed])))
     augment = None
     if cfg.augment:
         from train.augment import Augmentation
 
-        augmentation = Augmentation()
+        augmentation = Augmentation(code_rows=int(cfg.action_code))
         augment = lambda x: augmentation(x.cpu(), aug_rng).to(device)  # noqa: E731
     lr_at = paper_lr_schedule(cfg.lr_boundaries, cfg.lr_values)
     policy = GreedyQPolicy(q_net, device)

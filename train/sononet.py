@@ -53,6 +53,7 @@ class SonoNet16(nn.Module):
         layers: Sequence[int | str] = SONONET16_LAYERS,
         dueling: bool = False,
         head_norm: bool = True,
+        action_code: bool = False,
     ) -> None:
         super().__init__()
         self.in_channels = int(in_channels)
@@ -60,6 +61,7 @@ class SonoNet16(nn.Module):
         self.width = float(width)
         self.dueling = bool(dueling)
         self.head_norm = bool(head_norm)
+        self.action_code = bool(action_code)
         feats: list[nn.Module] = []
         c_in = self.in_channels
         for spec in layers:
@@ -79,6 +81,7 @@ class SonoNet16(nn.Module):
             nn.Conv2d(c_adapt, c_out, kernel_size=1, bias=not self.head_norm),
             nn.BatchNorm2d(c_out) if self.head_norm else nn.Identity(),
         )
+        self.code_embedding = nn.Linear(self.in_channels * self.num_outputs, c_adapt) if self.action_code else None
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -91,11 +94,24 @@ class SonoNet16(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        code = None
+        if self.action_code:
+            code = x[:, :, 0, : self.num_outputs].reshape(x.shape[0], -1)
+            code = code.float().div_(255.0) if code.dtype == torch.uint8 else code.float()
+            x = x[:, :, 1:, :]
         if getattr(self, "_channels_last", False):
             x = x.contiguous(memory_format=torch.channels_last)
         if x.dtype == torch.uint8:
             x = x.float().div_(255.0)
-        x = self.adaptation(self.features(x)).mean(dim=(2, 3))  # global average pooling (no softmax)
+        x = self.features(x)
+        if code is None:
+            x = self.adaptation(x)
+        else:
+            conv, norm, relu, *rest = self.adaptation
+            x = relu(norm(conv(x)) + self.code_embedding(code)[:, :, None, None])
+            for layer in rest:
+                x = layer(x)
+        x = x.mean(dim=(2, 3))  # global average pooling (no softmax)
         if not self.dueling:
             return x
         value, advantage = x[:, :1], x[:, 1:]
@@ -108,6 +124,8 @@ class SonoNet16(nn.Module):
             cfg["dueling"] = True
         if not self.head_norm:
             cfg["head_norm"] = False
+        if self.action_code:
+            cfg["action_code"] = True
         return cfg
 
 

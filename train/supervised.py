@@ -72,12 +72,15 @@ def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, e
     obs_buf = np.empty((num_states, base.frame_stack, h, w), dtype=np.uint8)
     scores = np.empty((num_states, NUM_ACTIONS), dtype=np.float32)
     offsets = np.empty((num_states, 3), dtype=np.float32)
+    headings = np.empty(num_states, dtype=np.float32)
     episode = 0
     obs, info = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
     for n in tqdm(range(num_states), desc=desc, unit="state", disable=not progress, file=sys.stderr):
         obs_buf[n] = obs
         scores[n] = base.expert_scores()
-        offsets[n] = (np.asarray(info["probe_pose"])[:3, 3] - np.asarray(info["goal_pose"])[:3, 3]) * 1e3
+        probe_pose, goal_pose = np.asarray(info["probe_pose"]), np.asarray(info["goal_pose"])
+        offsets[n] = (probe_pose[:3, 3] - goal_pose[:3, 3]) * 1e3
+        headings[n] = heading_deg(probe_pose[:3, :3], goal_pose[:3, :3])
         if rng.random() < expert_prob:
             action = int(np.argmax(scores[n]))
         elif behaviour is None:
@@ -88,7 +91,15 @@ def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, e
         if terminated or truncated:
             episode += 1
             obs, info = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
-    return {"obs": obs_buf, "scores": scores, "expert": scores.argmax(axis=1), "offset_mm": offsets}
+    return {"obs": obs_buf, "scores": scores, "expert": scores.argmax(axis=1), "offset_mm": offsets, "heading_deg": headings}
+
+
+def heading_deg(probe: np.ndarray, goal: np.ndarray) -> float:
+    """Signed angle (deg, (-180, 180]) about world z from the goal's array axis y_P to the
+    probe's, both projected on the horizontal plane: 0 = the goal's heading, 180 = the
+    same plane seen from the other end, +-90 = a transverse view."""
+    a, b = probe[:2, 1], goal[:2, 1]
+    return float(np.degrees(np.arctan2(b[0] * a[1] - b[1] * a[0], b @ a)))
 
 
 def concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -127,6 +138,16 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
     everything["by_dy_mm"] = {
         f"{lo:g}-{hi:g}" if hi < 1e8 else f">{lo:g}": figures((dy >= lo) & (dy < hi)) for lo, hi in zip(DY_BINS_MM[:-1], DY_BINS_MM[1:])
     }
+    heading = np.abs(data["heading_deg"])
+    everything["by_heading"] = {
+        name: figures(mask) for name, mask in (("aligned <45", heading < 45), ("transverse 45-135", (heading >= 45) & (heading <= 135)),
+                                               ("reversed >135", heading > 135))
+    }
+    far = dy >= DY_BINS_MM[-2]
+    everything["far_by_heading"] = {
+        name: figures(far & mask) for name, mask in (("aligned <45", heading < 45), ("transverse 45-135", (heading >= 45) & (heading <= 135)),
+                                                     ("reversed >135", heading > 135))
+    }
     translation = expert < 4
     everything["expert_translation"] = figures(translation)
     everything["expert_rotation"] = figures(~translation)
@@ -134,14 +155,14 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
 
 
 def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: int, lr: float, batch_size: int,
-                     seed: int, progress: bool = True, augment: bool = False) -> list[float]:
+                     seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0) -> list[float]:
     """Cross-entropy on the expert's actions (``augment``: :class:`train.augment.Augmentation`
     on every batch); returns the mean loss of each epoch."""
     from tqdm.auto import tqdm
 
     from train.augment import Augmentation
 
-    augmentation = Augmentation() if augment else None
+    augmentation = Augmentation(code_rows=code_rows) if augment else None
     rng = np.random.default_rng(np.random.SeedSequence([5, seed]))
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     n = len(data["expert"])
@@ -182,13 +203,16 @@ def greedy_behaviour(net: torch.nn.Module, epsilon: float, seed: int) -> Behavio
 
 
 def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float, image_shape: tuple[int, int],
-                max_volumes: int | None, progress: bool) -> dict[str, Any]:
+                max_volumes: int | None, progress: bool, action_code: bool = False) -> dict[str, Any]:
     """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol."""
     from eval.evaluate import evaluate
     from eval.policy import QNetworkPolicy
     from train.dqn import row_figures
 
-    policy = QNetworkPolicy(net, label="supervised", env_kwargs={"image_shape": tuple(image_shape)}, threads=None)
+    env_kwargs: dict[str, Any] = {"image_shape": tuple(image_shape)}
+    if action_code:
+        env_kwargs["action_code"] = True
+    policy = QNetworkPolicy(net, label="supervised", env_kwargs=env_kwargs, threads=None)
     result = evaluate([(policy, "checkpoint", "supervised")], setting=setting, split=split, voxel_mm=voxel_mm,
                       max_volumes=max_volumes, progress=progress)
     return {"split": split, **row_figures(result.rows[0].summary)}
@@ -208,6 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
+    parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
     parser.add_argument("--extra-scans", type=int, default=0, help="further scans of each training subject (never a test volume)")
     parser.add_argument("--dagger-rounds", type=int, default=0)
@@ -229,7 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     shape = tuple(args.image_shape)
     make = lambda split, **extra: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
-                                           image_shape=shape, mode="train", **extra)
+                                           image_shape=shape, mode="train", **({"action_code": True} if args.action_code else {}), **extra)
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
     train_env, test_env = make("train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make("test")
@@ -237,7 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
-    net = SonoNet16(4, NUM_ACTIONS, args.width)
+    net = SonoNet16(4, NUM_ACTIONS, args.width, action_code=args.action_code)
     if args.init:
         blob = torch.load(args.init, map_location="cpu", weights_only=True)
         net = SonoNet16(**blob["net_config"])
@@ -250,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             data = concat(data, extra)
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
-                                  args.seed + round_, progress, args.augment)
+                                  args.seed + round_, progress, args.augment, int(args.action_code))
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
             "train_seen": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
@@ -267,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         (out / "supervised.json").write_text(json.dumps(report, indent=2))
     torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": list(shape), "frame_stack": 4},
                out / "q_network.pt")
-    report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress)
+    report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress, args.action_code)
                              for split in ("test", "train")]
     report["seconds"] = time.perf_counter() - t0
     (out / "supervised.json").write_text(json.dumps(report, indent=2))
