@@ -46,13 +46,15 @@ from sono_mj.exceptions import ConfigurationError
 from sono_mj.imaging import LinearProbe, sample_image
 from sono_mj.plus import read_device_set, read_sequence, write_sequence
 from sono_mj.pose import ProbePose
+from sono_mj.reconstruct import Reconstruction, reconstruct, save_reconstruction
 from sono_mj.surface import SurfaceMap, extract_surface
 from sono_mj.volume import Volume, load_volume
 
 #: The paper's impedance: stiffness in the skin plane and along the probe (N/m), pressing force (N).
 PAPER_IMPEDANCE = {"k_tangential": 2000.0, "k_normal": 50.0, "press_force": 5.0}
-#: Gray value from which a ground-truth voxel counts as bone echo (the cohort's bone is 55 x brighter than tissue).
-BONE_GRAY = 200
+#: Default bone rule of :func:`compare`: a voxel is bone echo from the truth's 99.5th percentile of non-zero gray
+#: values (the cohort's specular bone echo is its brightest ~0.5 %; tissue speckle reaches the 99th percentile).
+BONE_QUANTILE = 0.995
 
 
 @dataclass(frozen=True)
@@ -177,19 +179,31 @@ def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: 
     return Acquisition(np.array(images), true_poses, tracked, timestamps, pass_index, np.array(ok), probe, info)
 
 
-def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float) -> tuple[Path, Path]:
-    """The recording as PLUS files: ``sweep.igs.mha`` (per-frame ``ProbeToReference``, mm) and ``sweep_config.xml``."""
+def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float, grid: Volume | None = None) -> tuple[Path, Path]:
+    """The recording as PLUS files: ``sweep.igs.mha`` (per-frame ``ProbeToReference``, mm) and ``sweep_config.xml``.
+
+    ``grid``: reconstruct onto this volume's voxel grid (``OutputOrigin`` and
+    ``OutputExtent`` in the configuration; ``Reference`` is the world frame), e.g. the
+    ground truth's, so that the reconstruction is a patient on the same grid; ``None``:
+    the grid covers the frames (PLUS's rule), ``spacing_mm`` isotropic.
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     to_mm = acq.tracked_poses.copy()
     to_mm[:, :3, 3] *= 1e3
     sequence = write_sequence(folder / "sweep.igs.mha", acq.images, {"ProbeToReference": to_mm}, timestamps=acq.timestamps)
     matrix = " ".join(f"{v:.9g}" for v in image_to_probe_mm(acq.probe).reshape(-1))
+    spacing = f"{spacing_mm} {spacing_mm} {spacing_mm}"
+    placement = ""
+    if grid is not None:
+        spacing = " ".join(f"{v:.9g}" for v in grid.spacing * 1e3)
+        extent = " ".join(f"0 {n - 1}" for n in grid.shape)
+        placement = f' OutputOrigin="{" ".join(f"{v:.9g}" for v in grid.origin * 1e3)}" OutputExtent="{extent}"'
     config = folder / "sweep_config.xml"
     config.write_text(
         '<PlusConfiguration version="2.1">\n  <CoordinateDefinitions>\n'
         f'    <Transform From="Image" To="Probe" Matrix="{matrix}"/>\n  </CoordinateDefinitions>\n'
-        f'  <VolumeReconstruction OutputSpacing="{spacing_mm} {spacing_mm} {spacing_mm}" Interpolation="LINEAR"\n'
+        f'  <VolumeReconstruction OutputSpacing="{spacing}"{placement} Interpolation="LINEAR"\n'
         '    CompoundingMode="MEAN" FillHoles="ON" ReferenceCoordinateFrame="Reference" ImageCoordinateFrame="Image">\n'
         '    <HoleFilling><HoleFillingElement Type="STICK" StickLengthLimit="9" NumberOfSticksToUse="1"/></HoleFilling>\n'
         "  </VolumeReconstruction>\n</PlusConfiguration>\n"
@@ -197,7 +211,7 @@ def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float) -
     return sequence, config
 
 
-def first_bone_depth(data: np.ndarray, spacing_z: float, threshold: float = BONE_GRAY) -> np.ndarray:
+def first_bone_depth(data: np.ndarray, spacing_z: float, threshold: float) -> np.ndarray:
     """Per (x, y) column, the height (m above voxel 0) of the first voxel >= ``threshold`` going down; NaN if none."""
     bone = data >= threshold
     has = bone.any(axis=2)
@@ -205,12 +219,27 @@ def first_bone_depth(data: np.ndarray, spacing_z: float, threshold: float = BONE
     return np.where(has, top * spacing_z, np.nan)
 
 
-def compare(reconstructed: Volume, truth: Volume) -> dict[str, float]:
+def bone_threshold(truth: Volume, bone_gray: float | None = None, bone_quantile: float = BONE_QUANTILE) -> float:
+    """The gray value from which a voxel counts as bone echo: ``bone_gray`` if given,
+    else the ``bone_quantile`` quantile of the truth's non-zero voxels (a rule that
+    follows the volumes' gray scale instead of a fixed number)."""
+    if bone_gray is not None:
+        if not (np.isfinite(bone_gray) and bone_gray > 0):
+            raise ConfigurationError(f"bone_gray must be a positive gray value, got {bone_gray!r}")
+        return float(bone_gray)
+    if not 0.0 < bone_quantile < 1.0:
+        raise ConfigurationError(f"bone_quantile must lie in (0, 1), got {bone_quantile!r}")
+    return float(np.quantile(truth.data[truth.data > 0], bone_quantile))
+
+
+def compare(reconstructed: Volume, truth: Volume, bone_gray: float | None = None, bone_quantile: float = BONE_QUANTILE) -> dict[str, float]:
     """Agreement of a reconstruction with the ground truth where it is covered.
 
     The truth is sampled (trilinear) at the reconstruction's voxel centres (both in the
     world frame); NCC over the voxels both fill (non-zero); the bone surface is the first
-    voxel >= :data:`BONE_GRAY` down each column, compared where both have one.
+    voxel >= :func:`bone_threshold` down each column, compared where both have one; the
+    skin is what the environment uses (:func:`sono_mj.surface.extract_surface` of each),
+    compared over the columns both footprints cover (signed: reconstruction minus truth).
     """
     idx = np.stack(np.indices(reconstructed.shape), axis=0).reshape(3, -1).astype(float)
     world = reconstructed.origin[:, None] + idx * reconstructed.spacing[:, None]
@@ -220,18 +249,69 @@ def compare(reconstructed: Volume, truth: Volume) -> dict[str, float]:
     both = (ours > 0) & (expected > 0)
     a, b = ours[both] - ours[both].mean(), expected[both] - expected[both].mean()
     ncc = float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum())) if both.any() else float("nan")
+    threshold = bone_threshold(truth, bone_gray, bone_quantile)
     dz = reconstructed.spacing[2]
-    h_ours = first_bone_depth(np.where(both, ours, 0), dz)
-    h_truth = first_bone_depth(np.where(both, expected, 0), dz)
+    h_ours = first_bone_depth(np.where(both, ours, 0), dz, threshold)
+    h_truth = first_bone_depth(np.where(both, expected, 0), dz, threshold)
     diff = np.abs(h_ours - h_truth)[np.isfinite(h_ours) & np.isfinite(h_truth)] * 1e3
+    skin_ours, skin_truth = extract_surface(reconstructed), extract_surface(truth)
+    xs, ys = np.meshgrid(skin_ours.xs, skin_ours.ys, indexing="ij")
+    on_both = skin_ours.footprint & np.asarray(skin_truth.inside(xs, ys))
+    skin = (skin_ours.heights - np.asarray(skin_truth.height(xs, ys)))[on_both] * 1e3
     return {
         "ncc": ncc,
         "covered_fraction_of_truth": float(both.sum() * np.prod(reconstructed.spacing) / max(1e-12, (truth.data > 0).sum() * np.prod(truth.spacing))),
         "mean_abs_gray_diff": float(np.abs(ours[both] - expected[both]).mean()) if both.any() else float("nan"),
+        "bone_gray": threshold,
         "bone_columns": int(diff.size),
         "bone_surface_median_mm": float(np.median(diff)) if diff.size else float("nan"),
         "bone_surface_within_1mm": float((diff <= 1.0).mean()) if diff.size else float("nan"),
+        "skin_columns": int(skin.size),
+        "skin_median_mm": float(np.median(skin)) if skin.size else float("nan"),
+        "skin_within_1mm": float((np.abs(skin) <= 1.0).mean()) if skin.size else float("nan"),
+        "footprint_fraction_of_truth": float(skin_ours.footprint.sum() * np.prod(reconstructed.spacing[:2]) / (skin_truth.footprint.sum() * np.prod(truth.spacing[:2]))),
     }
+
+
+def acquired_patient(rec: Reconstruction, truth: Volume, name: str | None = None) -> Volume:
+    """The reconstruction as a patient: world-aligned (``Reference`` is the world frame,
+    so ``up = "+z"``), with the ground truth's goal. The environment extracts its skin
+    from the reconstruction's own non-zero voxels (the paper's rule, as for any volume)."""
+    volume = rec.to_volume("+z", name=name or f"{truth.name}-acquired")
+    return volume.with_goal(truth.goal)
+
+
+def acquire_patient(
+    truth: Volume,
+    backend: Any,
+    folder: str | Path,
+    plan: SweepPlan = SweepPlan(),
+    method: str = "sdw",
+    probe: LinearProbe | None = None,
+    seed: int = 0,
+    same_grid: bool = True,
+    progress: bool = False,
+    bone_gray: float | None = None,
+) -> tuple[Volume, dict[str, Any]]:
+    """Sweep ``truth``, write the recording to ``folder``, reconstruct it, save the patient.
+
+    ``same_grid``: reconstruct on the truth's voxel grid (so the environment's start
+    region, a fraction of the volume's extent, is the same place on both); otherwise the
+    grid covers the frames at the truth's smallest spacing. Writes
+    ``folder/reconstructed.mha`` (+ goal sidecar) and ``folder/report.json``; returns
+    the patient and the report.
+    """
+    folder = Path(folder)
+    acq = acquire(truth, backend, plan, probe=probe, seed=seed, progress=progress)
+    seq_path, config_path = write_acquisition(acq, folder, float(truth.spacing.min() * 1e3), grid=truth if same_grid else None)
+    rec = reconstruct(read_sequence(seq_path), read_device_set(config_path), method=method, progress=progress)
+    source = {"sequence": str(seq_path), "ground_truth": str(truth.metadata.get("source", truth.name))}
+    out = save_reconstruction(rec, folder / "reconstructed.mha", up="+z", goal=truth.goal, source=source)
+    patient = acquired_patient(rec, truth)
+    report = {"out": str(out), "frames": int(len(acq.images)), **acq.info, "reconstruction": rec.stats,
+              "agreement": compare(patient, truth, bone_gray=bone_gray)}
+    (folder / "report.json").write_text(json.dumps(report, indent=2))
+    return patient, report
 
 
 def make_robot(robot: str, stiffness: tuple[float, float] | None = None) -> Any:
@@ -249,35 +329,41 @@ def make_robot(robot: str, stiffness: tuple[float, float] | None = None) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from sono_mj.reconstruct import reconstruct, save_reconstruction
-
     p = argparse.ArgumentParser(prog="python -m sono_mj.acquire", description=__doc__.splitlines()[0])
     p.add_argument("volume", help="ground-truth volume (any format load_volume reads)")
     p.add_argument("--out", required=True, help="output folder (sweep.igs.mha, sweep_config.xml, reconstruction)")
     p.add_argument("--robot", default="iiwa", choices=["iiwa", "iiwa-kinematic", "none"])
     p.add_argument("--stiffness", type=float, nargs=2, default=None, metavar=("TANGENTIAL", "NORMAL"), help="N/m (default the paper's 2000 50)")
-    defaults = SweepPlan()
-    for name in ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms"):
-        kind = int if name == "passes" else float
-        p.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(defaults, name))
+    add_plan_arguments(p)
     p.add_argument("--method", default="sdw", choices=["sdw", "plus"], help="reconstruction (default the paper's sdw)")
+    p.add_argument("--frames-grid", action="store_true", help="grid covering the frames instead of the truth's grid")
+    p.add_argument("--bone-gray", type=float, default=None, help=f"bone echo threshold of the comparison (default: the truth's {100 * BONE_QUANTILE:g}th percentile)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     truth = load_volume(args.volume)
-    plan = SweepPlan(**{k: getattr(args, k) for k in ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms")})
     backend = make_robot(args.robot, tuple(args.stiffness) if args.stiffness else None)
     try:
-        acq = acquire(truth, backend, plan, seed=args.seed, progress=True)
+        _, report = acquire_patient(truth, backend, args.out, plan_from_arguments(args), method=args.method, seed=args.seed,
+                                    same_grid=not args.frames_grid, progress=True, bone_gray=args.bone_gray)
     finally:
         backend.close()
-    spacing_mm = float(truth.spacing.min() * 1e3)
-    seq_path, config_path = write_acquisition(acq, args.out, spacing_mm)
-    rec = reconstruct(read_sequence(seq_path), read_device_set(config_path), method=args.method, progress=True)
-    out = save_reconstruction(rec, Path(args.out) / "reconstructed.mha", up="+z", goal=truth.goal, source={"sequence": str(seq_path), "ground_truth": str(args.volume)})
-    report = {"out": str(out), "frames": int(len(acq.images)), **acq.info, "reconstruction": rec.stats, "agreement": compare(rec.to_volume("+z"), truth)}
-    (Path(args.out) / "report.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     return 0
+
+
+PLAN_FIELDS = ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms")
+
+
+def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--speed-mm-s``, ``--rate-hz``, ... : the :class:`SweepPlan` fields, with its defaults."""
+    defaults = SweepPlan()
+    for name in PLAN_FIELDS:
+        kind = int if name == "passes" else float
+        parser.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(defaults, name))
+
+
+def plan_from_arguments(args: argparse.Namespace) -> SweepPlan:
+    return SweepPlan(**{k: getattr(args, k) for k in PLAN_FIELDS})
 
 
 if __name__ == "__main__":

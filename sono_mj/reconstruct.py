@@ -47,6 +47,7 @@ from typing import Any, Sequence
 
 import numba
 import numpy as np
+from scipy import ndimage
 
 from sono_mj.exceptions import SequenceError
 from sono_mj.plus import DeviceSet, ReconstructionConfig, TrackedSequence, image_to_frame, read_device_set, read_sequence
@@ -150,8 +151,11 @@ def _paste_sdw(image, rect, affine, spacing, radius, alpha, vsum, wsum):
 
 
 @numba.njit(cache=True, nogil=True)
-def _fill_sticks(values, acc, sticks, limit, n_use, out):
-    """PLUS's STICK filling of the voxels with ``acc`` < 256 (``acc``: fixed-point weights)."""
+def _fill_sticks(values, acc, near, sticks, limit, n_use, out):
+    """PLUS's STICK filling of the voxels with ``acc`` < 256 (``acc``: fixed-point weights).
+
+    ``near``: False where no voxel with weight lies within ``limit - 1`` steps along any
+    axis (no stick can reach such a hole: it stays 0 without searching)."""
     nx, ny, nz = values.shape
     n_sticks = sticks.shape[0]
     stick_values = np.zeros(n_sticks)
@@ -161,6 +165,9 @@ def _fill_sticks(values, acc, sticks, limit, n_use, out):
             for z in range(nz):
                 if acc[x, y, z] >= 256:
                     out[x, y, z] = values[x, y, z]
+                    continue
+                if not near[x, y, z]:
+                    out[x, y, z] = 0.0
                     continue
                 for s in range(n_sticks):
                     dx, dy, dz = sticks[s, 0], sticks[s, 1], sticks[s, 2]
@@ -214,6 +221,16 @@ def _fill_sticks(values, acc, sticks, limit, n_use, out):
                             used += 1
                             stick_weights[s] = 0.0
                 out[x, y, z] = math.floor(num / den) if den > 0 else 0.0
+
+
+def fill_sticks(values: np.ndarray, acc: np.ndarray, length_limit: int, sticks_to_use: int) -> np.ndarray:
+    """One STICK hole-filling pass (see the module docstring) over ``values`` with the
+    fixed-point weights ``acc``; the holes farther than ``length_limit - 1`` steps (in
+    every axis) from any voxel with weight are left 0 without a search."""
+    near = ndimage.maximum_filter(acc > 0, size=2 * length_limit - 1, mode="constant")
+    out = np.zeros_like(values, dtype=np.float64)
+    _fill_sticks(values.astype(np.float64), acc.astype(np.float64), near, STICKS, int(length_limit), int(sticks_to_use), out)
+    return out
 
 
 # -- grid -------------------------------------------------------------------------------
@@ -371,9 +388,7 @@ def reconstruct(
         acc = np.minimum(np.rint(wsum.astype(np.float64) * ACCUMULATION_UNIT), 65535.0)
         filled = mean.astype(np.float64)
         for element in config.hole_filling:
-            out = np.zeros_like(filled)
-            _fill_sticks(filled, acc, STICKS, element.length_limit, element.sticks_to_use, out)
-            filled = out
+            filled = fill_sticks(filled, acc, element.length_limit, element.sticks_to_use)
         mean = filled
     fill_s = time.perf_counter() - t1
     data = mean.astype(sequence.images.dtype)

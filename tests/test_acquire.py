@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
-from sono_mj.acquire import Acquisition, SweepPlan, acquire, compare, make_robot, write_acquisition
+from sono_mj.acquire import Acquisition, SweepPlan, acquire, acquire_patient, bone_threshold, compare, make_robot, write_acquisition
 from sono_mj.exceptions import ConfigurationError
 from sono_mj.imaging import LinearProbe, pixel_positions
 from sono_mj.plus import image_to_frame, read_device_set, read_sequence
 from sono_mj.pose import ProbePose
 from sono_mj.reconstruct import reconstruct
+from sono_mj.volume import Volume, load_volume, save_volume
 
 PROBE = LinearProbe(width=0.06, depth=0.06, shape=(120, 120))
 #: two 20 mm passes 30 mm apart over the middle of the 1 mm phantom: 82 frames
 PLAN = SweepPlan(passes=2, pass_spacing_mm=30.0, margin_mm=70.0)
+#: the analytic phantom's bone is gray 240, its tissue below 200 (the cohort's default quantile rule does not fit it)
+PHANTOM_BONE = 200.0
 
 
 def sweep(phantom, tmp_path, plan: SweepPlan) -> tuple[Acquisition, dict]:
@@ -22,7 +27,7 @@ def sweep(phantom, tmp_path, plan: SweepPlan) -> tuple[Acquisition, dict]:
     seq, config = write_acquisition(acq, tmp_path, spacing_mm=1.0)
     rec = reconstruct(read_sequence(seq), read_device_set(config), method="sdw", radius_mm=1.0)
     assert rec.default_up == "+z"  # the probe looked down -z of the world
-    return acq, compare(rec.to_volume("+z"), phantom)
+    return acq, compare(rec.to_volume("+z"), phantom, bone_gray=PHANTOM_BONE)
 
 
 def test_noise_free_sweep_reconstructs_the_truth(phantom, tmp_path):
@@ -62,3 +67,57 @@ def test_bad_plans(bad):
 def test_margin_longer_than_the_volume(phantom):
     with pytest.raises(ConfigurationError, match="shorter along y than twice the margin"):
         acquire(phantom, make_robot("none"), SweepPlan(margin_mm=100.0), probe=PROBE)
+
+
+# -- acquired patients (the truth's grid, its goal) and the comparison's rules -------------
+def test_acquired_patient_lies_on_the_truth_grid_with_its_goal(phantom, tmp_path):
+    patient, report = acquire_patient(phantom, make_robot("none"), tmp_path, PLAN, method="plus", probe=PROBE, bone_gray=PHANTOM_BONE)
+    assert patient.shape == phantom.shape
+    np.testing.assert_allclose(patient.origin, phantom.origin, atol=1e-9)
+    np.testing.assert_allclose(patient.spacing, phantom.spacing)
+    np.testing.assert_allclose(patient.goal.matrix, phantom.goal.matrix)
+    loaded = load_volume(tmp_path / "reconstructed.mha")  # what eval.evaluate --volumes reads
+    np.testing.assert_array_equal(loaded.data, patient.data)
+    np.testing.assert_allclose(loaded.goal.matrix, phantom.goal.matrix, atol=1e-9)
+    agreement = report["agreement"]
+    assert agreement["ncc"] >= 0.95 and abs(agreement["skin_median_mm"]) <= 1.0
+    assert json.loads((tmp_path / "report.json").read_text())["frames"] == 82
+
+
+def test_compare_measures_a_one_voxel_lift_of_the_skin(phantom):
+    """The truth moved up by one voxel (1 mm): skin +1 mm everywhere, bone +1 mm (so not within 0.5)."""
+    lifted = np.zeros_like(phantom.data)
+    lifted[:, :, 1:] = phantom.data[:, :, :-1]
+    agreement = compare(Volume(lifted, phantom.spacing, phantom.origin), phantom, bone_gray=PHANTOM_BONE)
+    assert agreement["skin_median_mm"] == pytest.approx(1.0, abs=1e-6)
+    assert agreement["bone_columns"] > 100 and agreement["bone_surface_median_mm"] == pytest.approx(1.0)
+    same = compare(phantom, phantom, bone_gray=PHANTOM_BONE)
+    assert same["skin_median_mm"] == 0.0 and same["bone_surface_within_1mm"] == 1.0 and same["ncc"] == pytest.approx(1.0)
+
+
+def test_bone_threshold_rule():
+    data = np.zeros((4, 4, 4), dtype=np.uint8)
+    data[..., :2] = np.arange(1, 33).reshape(4, 4, 2)  # non-zero 1..32, 32 zeros
+    truth = Volume(data, np.full(3, 1e-3))
+    assert bone_threshold(truth, bone_quantile=0.5) == pytest.approx(16.5)  # numpy's linear quantile of 1..32
+    assert bone_threshold(truth, bone_gray=7.0) == 7.0
+    for bad in ({"bone_gray": 0.0}, {"bone_gray": float("nan")}, {"bone_quantile": 1.0}):
+        with pytest.raises(ConfigurationError, match="bone_"):
+            bone_threshold(truth, **bad)
+
+
+def test_eval_acquired_runs_the_same_starts_on_truth_and_patient(phantom, tmp_path):
+    from eval.acquired import main
+
+    save_volume(phantom, tmp_path / "truth.npz")
+    out = tmp_path / "out"
+    # one pass at 1 mm per frame (the phantom's voxel), long enough to hold the start region
+    main(["--volumes", str(tmp_path / "truth.npz"), "--passes", "1", "--margin-mm", "20", "--speed-mm-s", "20", "--cases-per-volume", "1",
+          "--image-pixels", "80",
+          "--voxel-mm", "1", "--bone-gray", "200", "--out", str(out), "--no-progress"])
+    table = json.loads((out / "table.json").read_text())
+    truth, acquired = table["truth"], table["acquired"]
+    assert truth["protocol"]["start_seeds"] == acquired["protocol"]["start_seeds"]
+    assert [r["summary"]["successes"] for r in truth["rows"]] == [1]  # the expert, on the phantom
+    assert [r["summary"]["successes"] for r in acquired["rows"]] == [1]  # and on its acquired twin
+    assert (out / "patients" / "truth" / "reconstructed.goal.json").exists()

@@ -13,7 +13,7 @@ from scipy.ndimage import map_coordinates
 from sono_mj import load_volume
 from sono_mj.exceptions import SequenceError
 from sono_mj.plus import DeviceSet, ReconstructionConfig, StickFilling, TrackedSequence, read_device_set, read_sequence, write_sequence
-from sono_mj.reconstruct import STICKS, _fill_sticks, main, reconstruct
+from sono_mj.reconstruct import STICKS, _fill_sticks, fill_sticks, main, reconstruct
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "plus_spine_phantom"
 RECORDING = DATA / "SpinePhantomFreehand.igs.mha"
@@ -169,17 +169,27 @@ def test_stick_filling_hand_computed():
     values[0, 1, 1], values[3, 1, 1] = 10.0, 40.0  # a row along x with a 2-voxel hole between
     acc[0, 1, 1] = acc[3, 1, 1] = 256.0
     values[5, 1, 1], acc[5, 1, 1] = 99.0, 100.0  # weight < 1: itself a hole, its neighbours span it
-    out = np.zeros_like(values)
-    _fill_sticks(values, acc, STICKS, 9, 1, out)
+    out = fill_sticks(values, acc, 9, 1)
     # PLUS's stick weights: w_fwd = (rvs + 1) / (fwd + rvs + 1), truncated to the voxel type
     assert out[1, 1, 1] == 25.0  # fwd 2 (40), rvs 1 (10): w_fwd = 2/4
     assert out[2, 1, 1] == 32.0  # fwd 1 (40), rvs 2 (10): w_fwd = 3/4 -> 32.5
     assert out[0, 1, 1] == 10.0 and out[3, 1, 1] == 40.0  # filled voxels keep their value
     assert out[4, 1, 1] == 79.0  # spanned by (3) and the weak (5): 99 * 2/3 + 40 / 3
     assert out[5, 1, 1] == 0.0  # weight < 1 and nothing beyond it along any stick
-    short = np.zeros_like(values)
-    _fill_sticks(values, acc, STICKS, 3, 1, short)  # a 4-voxel stick is over the limit
+    short = fill_sticks(values, acc, 3, 1)  # a 4-voxel stick is over the limit
     assert short[1, 1, 1] == 0.0
+
+
+def test_stick_filling_skips_only_holes_no_stick_reaches():
+    """Skipping the holes far from data changes nothing: the full search over every hole agrees."""
+    rng = np.random.default_rng(3)
+    acc = np.where(rng.random((30, 24, 20)) < 0.01, rng.choice([100.0, 256.0, 700.0], size=(30, 24, 20)), 0.0)
+    values = np.where(acc > 0, rng.integers(1, 255, size=acc.shape), 0).astype(np.float64)
+    for limit, use in [(9, 1), (4, 3)]:
+        everywhere = np.zeros_like(values)
+        _fill_sticks(values, acc, np.ones(acc.shape, dtype=bool), STICKS, limit, use, everywhere)
+        np.testing.assert_array_equal(fill_sticks(values, acc, limit, use), everywhere)
+        assert 0 < (everywhere[acc == 0] > 0).mean() < 1  # some holes filled, some not
 
 
 def test_lands_on_plus_own_reconstruction():
