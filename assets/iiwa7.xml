@@ -16,7 +16,14 @@
   actuator torques on each joint, so the Cartesian impedance actuators added by the scene
   obey the same limits), link masses base..link7 4.86 3.40 3.43 4.00 3.43 2.13 2.31 0.34 kg.
   Inertias: solid cylinders of radius ~60 mm over each link's extent (an approximation;
-  KUKA does not publish them). Geometry: capsules and cylinders of our own.
+  KUKA does not publish them).
+  Geometry: the KUKA LBR iiwa 7 R800 link meshes of the IFL-CAMP iiwa_stack (BSD 2-Clause,
+  assets/iiwa7/LICENSE), made by tools/make_iiwa_meshes.py: visual/link_<i>.stl decimated (group 1,
+  no collision), collision/link_<i>.stl the convex hulls of the collision meshes (geoms
+  "link<i>_geom", group 3). Each mesh is in its URDF link frame; its pos/quat here is the fixed
+  transform from the DH body frame to that frame (the macro's joint origins composed at q = 0,
+  with the visual origin; joint 4 turns the other way round in the URDF, q_urdf4 = -q4, the
+  others alike). tests/test_iiwa_meshes.py checks the placement against the URDF chain.
 
   Actuators (a joint-space trajectory servo, see sono_mj/robot/control.py):
     posture<i>      position servo, kp (N m/rad), ctrl = q_ref(t) from the IK;
@@ -27,7 +34,7 @@
   detected and reported as "self_collision"); adjacent links never collide (MuJoCo default).
 -->
 <mujoco model="iiwa7">
-  <compiler angle="radian" autolimits="true"/>
+  <compiler angle="radian" autolimits="true" meshdir="iiwa7"/>
 
   <default>
     <default class="iiwa">
@@ -45,46 +52,76 @@
       <default class="iiwa_grey">
         <geom material="iiwa_grey"/>
       </default>
+      <default class="iiwa_visual">
+        <geom type="mesh" contype="0" conaffinity="0" group="1"/>
+      </default>
+      <default class="iiwa_collision">
+        <geom type="mesh" group="3" rgba="0.2 0.6 1 0.3"/>
+      </default>
     </default>
   </default>
 
   <asset>
     <material name="iiwa_orange" rgba="0.95 0.45 0.08 1"/>
     <material name="iiwa_grey" rgba="0.35 0.35 0.38 1"/>
+    <mesh name="link0_visual" file="visual/link_0.stl"/>
+    <mesh name="link0_hull" file="collision/link_0.stl"/>
+    <mesh name="link1_visual" file="visual/link_1.stl"/>
+    <mesh name="link1_hull" file="collision/link_1.stl"/>
+    <mesh name="link2_visual" file="visual/link_2.stl"/>
+    <mesh name="link2_hull" file="collision/link_2.stl"/>
+    <mesh name="link3_visual" file="visual/link_3.stl"/>
+    <mesh name="link3_hull" file="collision/link_3.stl"/>
+    <mesh name="link4_visual" file="visual/link_4.stl"/>
+    <mesh name="link4_hull" file="collision/link_4.stl"/>
+    <mesh name="link5_visual" file="visual/link_5.stl"/>
+    <mesh name="link5_hull" file="collision/link_5.stl"/>
+    <mesh name="link6_visual" file="visual/link_6.stl"/>
+    <mesh name="link6_hull" file="collision/link_6.stl"/>
+    <mesh name="link7_visual" file="visual/link_7.stl"/>
+    <mesh name="link7_hull" file="collision/link_7.stl"/>
   </asset>
 
   <worldbody>
     <body name="base" childclass="iiwa">
       <inertial pos="0 0 0.07" mass="4.86" diaginertia="0.0200 0.0200 0.0120"/>
-      <geom name="base_geom" class="iiwa_grey" type="cylinder" size="0.075 0.075" pos="0 0 0.075"/>
+      <geom name="base_visual" class="iiwa_visual" mesh="link0_visual" material="iiwa_grey" pos="0 0 0" quat="1 0 0 0"/>
+      <geom name="base_geom" class="iiwa_collision" mesh="link0_hull" pos="0 0 0" quat="1 0 0 0"/>
       <body name="link1">
         <joint name="joint1" range="-2.96706 2.96706" actuatorfrcrange="-176 176"/>
         <inertial pos="0 0 0.25" mass="3.40" diaginertia="0.0144 0.0144 0.0061"/>
-        <geom name="link1_geom" type="capsule" size="0.065" fromto="0 0 0.19 0 0 0.30"/>
+        <geom name="link1_visual" class="iiwa_visual" mesh="link1_visual" material="iiwa_orange" pos="0 0 0.1575" quat="1 0 0 0"/>
+        <geom name="link1_geom" class="iiwa_collision" mesh="link1_hull" pos="0 0 0.1575" quat="1 0 0 0"/>
         <body name="link2" pos="0 0 0.340" quat="0.70710678118654752 -0.70710678118654752 0 0">
           <joint name="joint2" range="-2.09440 2.09440" actuatorfrcrange="-176 176"/>
           <inertial pos="0 -0.07 0" mass="3.43" diaginertia="0.0104 0.0062 0.0104"/>
-          <geom name="link2_geom" class="iiwa_grey" type="cylinder" size="0.068 0.06" euler="0 0 0"/>
+          <geom name="link2_visual" class="iiwa_visual" mesh="link2_visual" material="iiwa_orange" pos="0 0 0" quat="0 0 0 1"/>
+          <geom name="link2_geom" class="iiwa_collision" mesh="link2_hull" pos="0 0 0" quat="0 0 0 1"/>
           <body name="link3" quat="0.70710678118654752 0.70710678118654752 0 0">
             <joint name="joint3" range="-2.96706 2.96706" actuatorfrcrange="-110 110"/>
             <inertial pos="0 0 0.28" mass="4.00" diaginertia="0.0169 0.0169 0.0072"/>
-            <geom name="link3_geom" type="capsule" size="0.06" fromto="0 0 0.15 0 0 0.30"/>
+            <geom name="link3_visual" class="iiwa_visual" mesh="link3_visual" material="iiwa_orange" pos="0 0 0.184" quat="1 0 0 0"/>
+            <geom name="link3_geom" class="iiwa_collision" mesh="link3_hull" pos="0 0 0.184" quat="1 0 0 0"/>
             <body name="link4" pos="0 0 0.400" quat="0.70710678118654752 -0.70710678118654752 0 0">
               <joint name="joint4" range="-2.09440 2.09440" actuatorfrcrange="-110 110"/>
               <inertial pos="0 -0.07 0" mass="3.43" diaginertia="0.0104 0.0062 0.0104"/>
-              <geom name="link4_geom" class="iiwa_grey" type="cylinder" size="0.062 0.058"/>
+              <geom name="link4_visual" class="iiwa_visual" mesh="link4_visual" material="iiwa_orange" pos="0 0 0" quat="0 1 0 0"/>
+              <geom name="link4_geom" class="iiwa_collision" mesh="link4_hull" pos="0 0 0" quat="0 1 0 0"/>
               <body name="link5" quat="0.70710678118654752 0.70710678118654752 0 0">
                 <joint name="joint5" range="-2.96706 2.96706" actuatorfrcrange="-110 110"/>
                 <inertial pos="0 0 0.27" mass="2.13" diaginertia="0.0090 0.0090 0.0038"/>
-                <geom name="link5_geom" type="capsule" size="0.055" fromto="0 0 0.14 0 0 0.30"/>
+                <geom name="link5_visual" class="iiwa_visual" mesh="link5_visual" material="iiwa_orange" pos="0 0 0.184" quat="0 0 0 1"/>
+                <geom name="link5_geom" class="iiwa_collision" mesh="link5_hull" pos="0 0 0.184" quat="0 0 0 1"/>
                 <body name="link6" pos="0 0 0.400" quat="0.70710678118654752 -0.70710678118654752 0 0">
                   <joint name="joint6" range="-2.09440 2.09440" actuatorfrcrange="-40 40"/>
                   <inertial pos="0 -0.02 0" mass="2.31" diaginertia="0.0050 0.0045 0.0050"/>
-                  <geom name="link6_geom" class="iiwa_grey" type="cylinder" size="0.058 0.055"/>
+                  <geom name="link6_visual" class="iiwa_visual" mesh="link6_visual" material="iiwa_orange" pos="0 0 -0.0607" quat="0 0 0 1"/>
+                  <geom name="link6_geom" class="iiwa_collision" mesh="link6_hull" pos="0 0 -0.0607" quat="0 0 0 1"/>
                   <body name="link7" quat="0.70710678118654752 0.70710678118654752 0 0">
                     <joint name="joint7" range="-3.05433 3.05433" actuatorfrcrange="-40 40"/>
                     <inertial pos="0 0 0.10" mass="0.34" diaginertia="0.0004 0.0004 0.0003"/>
-                    <geom name="link7_geom" class="iiwa_grey" type="cylinder" size="0.045 0.0125" pos="0 0 0.1135"/>
+                    <geom name="link7_visual" class="iiwa_visual" mesh="link7_visual" material="iiwa_grey" pos="0 0 0.0805" quat="1 0 0 0"/>
+                    <geom name="link7_geom" class="iiwa_collision" mesh="link7_hull" pos="0 0 0.0805" quat="1 0 0 0"/>
                     <site name="flange" pos="0 0 0.126" size="0.005" rgba="0.1 0.1 0.1 1"/>
                   </body>
                 </body>

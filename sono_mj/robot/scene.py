@@ -4,6 +4,8 @@ The scene for one volume is::
 
     world
     |-- bed (box) under the scanned patch
+    |-- body: a prone torso (ellipsoids: trunk, pelvis, head; capsules: legs) on the bed,
+    |         the skin patch set into its back (:func:`add_body`)
     |-- patient: height field of ``surface.heightmap(resolution)``, placed so that its
     |            elevation at world (x, y) is the volume's skin height there
     |-- base (pose from :func:`default_base_pose`) -- iiwa link1..link7 -- flange site
@@ -70,6 +72,10 @@ class SceneOptions:
             probe finds skin wherever the task can take it before it leaves the patient.
         contact_solref: (time constant s, damping ratio) of the tip-skin contact.
         contact_solimp: MuJoCo solimp of the tip-skin contact.
+        contact_friction: sliding friction coefficient of the probe on the gel-covered skin
+            (Coulomb, elliptic cone; 0: frictionless). Coupling gel is a lubricant: probe-on-
+            gel-on-skin friction is about 0.05-0.2; 0.1 means sliding or tilting the probe
+            against 5 N of press needs up to 0.5 N of tangential force.
         k_tangential: Cartesian stiffness along the skin tangents (N/m).
         k_normal: Cartesian stiffness along the skin normal (N/m).
         press_force: pressing force along the inward normal at rest (N).
@@ -83,6 +89,8 @@ class SceneOptions:
         offscreen: size of the offscreen framebuffer (px).
         obstacles: further boxes in the room, ``((centre xyz, half sizes xyz), ...)`` in world
             metres (equipment beside the bed); they collide with the arm as the bed does.
+        body: add the patient's body around the skin patch (:func:`add_body`); it collides
+            with the arm (and the probe) as the bed does.
     """
 
     timestep: float = 0.002
@@ -90,6 +98,7 @@ class SceneOptions:
     hfield_base: float = 0.03
     contact_solref: tuple[float, float] = (0.004, 1.0)
     contact_solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    contact_friction: float = 0.1
     k_tangential: float = 4000.0
     k_normal: float = 50.0
     press_force: float = 5.0
@@ -102,6 +111,47 @@ class SceneOptions:
     effective_inertia: float = 0.02
     offscreen: tuple[int, int] = (1280, 960)
     obstacles: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
+    body: bool = True
+
+
+#: Clearance (m) of the body's highest point below the skin patch's lowest sample: the body never
+#: reaches above the height field, so the probe touches the volume's skin only.
+BODY_CLEARANCE = 0.004
+#: Body parts: (name, type, centre (dx, dy) from the patch centre in m, half sizes (x, y) in m,
+#: height of the top above the bed as a fraction of the trunk's). The patient lies prone along
+#: +y (head at -y, the scanned lumbar patch at the lower back).
+BODY_PARTS = (
+    ("trunk", "ellipsoid", (0.0, -0.12), (0.19, 0.32), 1.0),
+    ("pelvis", "ellipsoid", (0.0, 0.24), (0.17, 0.15), 0.85),
+    ("head", "ellipsoid", (0.0, -0.56), (0.08, 0.11), 0.62),
+    ("leg_left", "capsule", (-0.085, 0.78), (0.065, 0.38), 0.45),
+    ("leg_right", "capsule", (0.085, 0.78), (0.065, 0.38), 0.45),
+)
+
+
+def add_body(world: mujoco.MjsBody, centre: tuple[float, float], skin_min: float, bed_top: float) -> None:
+    """A simple prone body on the bed around the skin patch (static geoms, contype as the bed).
+
+    Each part of :data:`BODY_PARTS` stands on the bed (``bed_top``) and reaches up to a fraction of
+    the trunk height ``h = skin_min - BODY_CLEARANCE - bed_top``: ellipsoids centred on the bed top
+    with vertical half axis ``f h`` (their lower halves are inside the bed), legs as capsules along
+    y of radius ``f h / 2`` lying on it. The trunk's top is ``BODY_CLEARANCE`` below the lowest
+    height-field sample, so the height field (the volume's skin, with its 30 mm solid base) sits in
+    the trunk's back and is the only part the probe can reach inside the patch.
+    """
+    h = skin_min - BODY_CLEARANCE - bed_top
+    for name, kind, (dx, dy), (ax, ay), frac in BODY_PARTS:
+        top = frac * h
+        pos = [centre[0] + dx, centre[1] + dy, bed_top]
+        if kind == "ellipsoid":
+            geom = world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[ax, ay, top], pos=pos)
+        else:
+            r = top / 2
+            pos[2] = bed_top + r
+            geom = world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, ay - r, 0],
+                                  pos=pos, quat=[np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])
+        geom.rgba = [0.80, 0.62, 0.52, 1.0]
+        geom.contype, geom.conaffinity, geom.condim = PATIENT_CONTYPE, PATIENT_CONAFFINITY, 1
 
 
 def _strip(name: str) -> str:
@@ -135,6 +185,8 @@ def build_scene(
     opt = options or SceneOptions()
     if opt.hfield_resolution <= 0:
         raise ConfigurationError(f"hfield_resolution must be positive (m), got {opt.hfield_resolution}")
+    if not opt.contact_friction >= 0:
+        raise ConfigurationError(f"contact_friction must be >= 0, got {opt.contact_friction}")
     spec = mujoco.MjSpec.from_file(str(IIWA_XML))
     spec.modelname = "sono_mj_scan"
     spec.option.timestep = opt.timestep
@@ -215,7 +267,8 @@ def build_scene(
     cx, cy = 0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1])
     world.add_geom(
         name="patient", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="patient", pos=[cx, cy, zmin],
-        rgba=[0.86, 0.68, 0.58, 0.4], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
+        rgba=[0.86, 0.68, 0.58, 0.4], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY,
+        condim=3 if opt.contact_friction > 0 else 1, friction=[max(opt.contact_friction, 0.0), 0.005, 0.0001],
         solref=list(opt.contact_solref), solimp=list(opt.contact_solimp), priority=2,
     )
     # -- the examination bed (the patient lies prone along y)
@@ -224,6 +277,8 @@ def build_scene(
         name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.35, 1.0, 0.05], pos=[cx, cy + 0.25, bed_top - 0.05],
         rgba=[0.25, 0.4, 0.55, 1], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY, condim=1,
     )
+    if opt.body:
+        add_body(world, (cx, cy), zmin, bed_top)
     for i, (centre, half) in enumerate(opt.obstacles):
         world.add_geom(
             name=f"obstacle{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(centre),
