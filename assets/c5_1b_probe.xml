@@ -17,10 +17,12 @@
   origin at the centre of the probe face, z_P along the beam into the patient, y_P
   along the transducer array, x_P normal to the image plane.
 
-  Contact: only the 2 mm tip sphere touches the patient (contype 1 / conaffinity 1,
-  frictionless condim 1, as on gel). It stands for the acoustic coupling point at the
-  face centre: a rigid 50 mm arc would roll off its centre when tilted in-plane, where a
-  real probe indents the tissue. Tilted by beta against the skin normal, the sphere
+  Contact: only the 2 mm tip sphere touches the patient (contype 1 / conaffinity 1).
+  Friction is the patient's (the height field has the higher priority: condim 3, gel
+  friction mu = 0.1, sono_mj.robot.scene.SceneOptions.contact_friction). The sphere stands
+  for the acoustic coupling point at the face centre: a rigid 50 mm arc would roll off its
+  centre when tilted in-plane, where a real probe indents the tissue (the indentation is
+  modelled in the image, sono_mj/compression.py). Tilted by beta against the skin normal, the sphere
   holds the face centre r (1 - cos beta) above the skin (0.27 mm at 30 deg); the backend
   aims its IK at that point so the servo and the contact agree. The curved face and the handle are visual only.
   The site "probe_touch" covers the tip for the touch sensor (normal contact force, N).

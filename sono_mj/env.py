@@ -1,7 +1,8 @@
 """``SonoMJ/ProbeNav-v0``: the paper's probe-navigation task as a gymnasium environment.
 
 Each step: the task turns the action into a commanded pose, the backend (``robot``)
-realises it, the image is sampled at the *achieved* pose, the confidence term is
+realises it, the image is sampled at the *achieved* pose (with the tissue compression and
+contact loss the backend reports, :mod:`sono_mj.compression`), the confidence term is
 computed if enabled, and the task scores the step. See :mod:`sono_mj.task` for the
 rules and :mod:`sono_mj.backends` for the backends.
 """
@@ -17,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sono_mj.backends import MoveResult, make_backend
+from sono_mj.compression import probe_image
 from sono_mj.exceptions import ConfigurationError, GoalError
 from sono_mj.imaging import IMAGE_SHAPE, make_probe, sample_image
 from sono_mj.pose import ProbePose
@@ -195,7 +197,7 @@ class ProbeNavEnv(gym.Env):
         result = self.backend.reset(start, self.np_random)
         self._last_move = result
         self.task.reset(start, result.achieved)
-        self._image = sample_image(self.volume, result.achieved, self.probe)
+        self._image, _ = probe_image(self.volume, result.achieved, self.probe, result.info)
         self._confidence_value = self._confidence(self._image)
         self._frames.clear()
         for _ in range(self.frame_stack):
@@ -214,13 +216,15 @@ class ProbeNavEnv(gym.Env):
         else:
             result = self.backend.move(proposal.commanded)
         self._last_move = result
-        image = sample_image(self.volume, result.achieved, self.probe)  # type: ignore[arg-type]
+        # tissue compression and contact loss (sono_mj.compression); nonzero: the tissue's
+        image, nonzero = probe_image(self.volume, result.achieved, self.probe, result.info)  # type: ignore[arg-type]
         confidence = self._confidence(image)
         delta_c = 0.0
         if self.confidence and confidence is not None and self._confidence_value is not None:
             delta_c = confidence - self._confidence_value
-        nonzero = float(np.count_nonzero(image)) / image.size
         outcome = task.complete(proposal, result.achieved, result.ok, nonzero, delta_c)
+        if result.info.get("contact_lost") and outcome.event == "move":
+            outcome.event = "contact_lost"  # blank image, the episode goes on
         self._image, self._confidence_value = image, confidence
         self._frames.append(self._frame(image, int(action)))
         info = self._info(result, outcome.event, (outcome.delta_d, outcome.delta_theta, outcome.delta_c))

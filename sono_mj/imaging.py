@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Callable
 
 import numpy as np
 from scipy import ndimage
@@ -128,20 +129,29 @@ def _flat_plane_points(probe: ProbeGeometry) -> np.ndarray:
     return flat
 
 
-def sample_plane(volume: Volume, pose: ProbePose, probe: ProbeGeometry | None = None) -> np.ndarray:
+def sample_plane(
+    volume: Volume, pose: ProbePose, probe: ProbeGeometry | None = None, depth_map: Callable[[np.ndarray], np.ndarray] | None = None
+) -> np.ndarray:
     """The ultrasound image ``(h, w)`` float32 seen by ``probe`` at ``pose``.
 
     Trilinear interpolation of the voxel grid; 0 outside the volume. One vectorised
-    call, no Python loop over pixels.
+    call, no Python loop over pixels. ``depth_map`` (optional) remaps each pixel's depth
+    ``z`` along ``z_P`` to the depth sampled in the volume (tissue compression,
+    :mod:`sono_mj.compression`).
     """
     probe = probe or LinearProbe()
+    points = _flat_plane_points(probe)
+    if depth_map is not None:
+        points = np.stack([points[0], depth_map(points[1])])
     # index = (p + y * y_P + z * z_P - origin) / spacing, as one (3, 2) @ (2, N) product.
     axes = np.stack([pose.y_axis, pose.z_axis], axis=1) / volume.spacing[:, None]
-    coords = axes @ _flat_plane_points(probe) + ((pose.position - volume.origin) / volume.spacing)[:, None]
+    coords = axes @ points + ((pose.position - volume.origin) / volume.spacing)[:, None]
     values = ndimage.map_coordinates(volume.data, coords, order=1, mode="constant", cval=0.0, output=np.float32, prefilter=False)
     return values.reshape(probe.shape)
 
 
-def sample_image(volume: Volume, pose: ProbePose, probe: ProbeGeometry | None = None) -> np.ndarray:
+def sample_image(
+    volume: Volume, pose: ProbePose, probe: ProbeGeometry | None = None, depth_map: Callable[[np.ndarray], np.ndarray] | None = None
+) -> np.ndarray:
     """:func:`sample_plane` rounded to uint8 gray values (the observation's type)."""
-    return np.clip(np.rint(sample_plane(volume, pose, probe)), 0, 255).astype(np.uint8)
+    return np.clip(np.rint(sample_plane(volume, pose, probe, depth_map)), 0, 255).astype(np.uint8)

@@ -59,6 +59,15 @@ pose is restored (the documented roll-back; nothing else is teleported). The epi
 continues after a failed move (the task decides what to do with the status).
 
 A reconfiguring move's ``contact_lost_ms`` counts from the landing (the lift is planned).
+
+Contact and tissue (``info``): ``contact_force`` (N, normal), ``indentation_mm`` (the tissue
+model's ``F / k``, :class:`sono_mj.compression.TissueModel`), ``compression_depth_mm`` (its
+layer), ``contact_lost`` (settled force below ``tissue.min_force``: the image is blank, a
+move is still ``"ok"`` and the episode goes on) and a safe-RL cost ``info["cost"]`` =
+``max(0, F - force_limit) / 1 N + 1[contact lost] + max(0, tilt - tilt_limit_deg) / 1 deg``
+(tilt: the probe axis against the inward skin normal), its terms in ``info["cost_terms"]``.
+The pressing force is the ``press_force`` option (default 5 N; :meth:`IiwaBackend.set_press_force`
+changes it between moves, 0 lifts the press off).
 Headless rendering needs ``MUJOCO_GL=egl`` (or ``osmesa``) set before mujoco is first
 imported: :func:`sono_mj.backends.use_headless_gl` at the entry points does that.
 """
@@ -67,13 +76,14 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
 from sono_mj.backends.base import MoveResult
+from sono_mj.compression import TissueModel
 from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
 from sono_mj.pose import ProbePose, orientation_error, rotation_about
 from sono_mj.robot.control import (
@@ -159,6 +169,13 @@ class IiwaBackend:
         air_speed_fraction: peak joint speed of a reconfiguration's phases (fraction of the
             published speeds).
         config_iterations: IK iterations per candidate configuration (reset, reconfiguration).
+        press_force: pressing force (N) along the inward skin normal; None: the scene
+            options' (5 N).
+        tissue: the tissue model under the probe (indentation, compression depth, the force
+            below which contact is lost), :class:`sono_mj.compression.TissueModel`.
+        force_limit: contact force (N) above which ``info["cost"]`` counts the excess.
+        tilt_limit_deg: probe tilt against the skin normal (deg) above which the cost counts
+            the excess (the task's 30 deg).
     """
 
     name = "iiwa"
@@ -184,6 +201,10 @@ class IiwaBackend:
         reconfigure: bool = True,
         air_speed_fraction: float = 0.5,
         config_iterations: int = 100,
+        press_force: float | None = None,
+        tissue: TissueModel | None = None,
+        force_limit: float = 10.0,
+        tilt_limit_deg: float = 30.0,
     ) -> None:
         if move_time <= 0 or settle_time < 0 or max_settle_time < 0 or chunk < 1:
             raise ConfigurationError(
@@ -193,6 +214,12 @@ class IiwaBackend:
         self.dynamics = bool(dynamics)
         self.name = "iiwa" if self.dynamics else "iiwa-kinematic"
         self.options = scene_options or SceneOptions()
+        if press_force is not None:
+            self.options = replace(self.options, press_force=self._check_force(press_force))
+        self.tissue = tissue or TissueModel()
+        if not (force_limit > 0 and 0 < tilt_limit_deg < 180):
+            raise ConfigurationError(f"force_limit (N) and tilt_limit_deg must be positive, got {force_limit}, {tilt_limit_deg}")
+        self.force_limit, self.tilt_limit_deg = float(force_limit), float(tilt_limit_deg)
         self.move_time, self.min_move_time = float(move_time), float(min_move_time)
         self.settle_time, self.max_settle_time = float(settle_time), float(max_settle_time)
         self.reset_settle_time = float(reset_settle_time)
@@ -225,6 +252,28 @@ class IiwaBackend:
         self.surface: SurfaceMap | None = None
         self._valid: dict[str, np.ndarray] | None = None
         self._commanded: ProbePose | None = None
+
+    @staticmethod
+    def _check_force(force: float) -> float:
+        if not (np.isfinite(force) and force >= 0):
+            raise ConfigurationError(f"press_force must be a finite force >= 0 (N), got {force!r}")
+        return float(force)
+
+    @property
+    def press_force(self) -> float:
+        """The pressing force (N) along the inward skin normal."""
+        return float(self.options.press_force)
+
+    def set_press_force(self, force: float) -> None:
+        """Press with ``force`` (N) from the next physics step on (0: the press is lifted off).
+
+        The normal axis of the Cartesian impedance gets the set point ``force / k_n`` below
+        the skin (:class:`sono_mj.robot.control.ImpedanceController`).
+        """
+        self.options = replace(self.options, press_force=self._check_force(force))
+        if self.model is not None:
+            self.ctrl.press_depth = self.options.press_force / self.options.k_normal
+            self.data.ctrl[self.ctrl.cart[2]] = -self.ctrl.press_depth
 
     # ------------------------------------------------------------------ loading --------
     @staticmethod
@@ -935,6 +984,14 @@ class IiwaBackend:
         n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))
         normal = float(dp @ n)
         force = self.ctrl.contact_force() if self.dynamics else self.options.press_force
+        uncoupled = bool(force < self.tissue.min_force)
+        n_here = self.fast.normal(float(achieved.position[0]), float(achieved.position[1]))
+        tilt = float(np.rad2deg(np.arccos(np.clip(-float(achieved.z_axis @ n_here), -1.0, 1.0))))
+        terms = {
+            "excess_force_n": max(0.0, float(force) - self.force_limit),
+            "contact_lost": float(uncoupled),
+            "tilt_excess_deg": max(0.0, tilt - self.tilt_limit_deg),
+        }
         info = {
             "joint_positions": self.ctrl.q,
             "contact_force": float(force),
@@ -952,6 +1009,13 @@ class IiwaBackend:
             "reconfigurations": self._reconfigurations,
             "failure": dict(self._violation) if self._violation is not None and status != "ok" else None,
             "physics_steps": self._steps,
+            "press_force": self.press_force,
+            "indentation_mm": 0.0 if uncoupled else self.tissue.indentation(float(force)) * 1e3,
+            "compression_depth_mm": self.tissue.layer_depth * 1e3,
+            "contact_lost": uncoupled,
+            "tilt_to_normal_deg": tilt,
+            "cost": float(sum(terms.values())),
+            "cost_terms": terms,
         }
         return MoveResult(achieved, status, info)
 
