@@ -29,8 +29,9 @@ from typing import Any, Sequence
 
 from eval.evaluate import Evaluation, _json_default, evaluate
 from eval.policy import EvalPolicy, load_checkpoint_policy, make_baseline, parse_checkpoint_spec
-from sono_mj.acquire import BONE_QUANTILE, SweepPlan, acquire_patient, add_plan_arguments, make_robot, plan_from_arguments
-from sono_mj.imaging import LinearProbe
+from sono_mj.acquire import (BONE_QUANTILE, SweepPlan, acquire_patient, add_plan_arguments, add_probe_arguments, make_robot,
+                             plan_from_arguments, recording_probe)
+from sono_mj.imaging import ConvexProbe, LinearProbe
 from sono_mj.volume import Volume, load_volume
 
 
@@ -42,7 +43,7 @@ def acquire_patients(
     method: str = "plus",
     seed: int = 0,
     bone_gray: float | None = None,
-    probe: LinearProbe | None = None,
+    probe: LinearProbe | ConvexProbe | None = None,
     progress: bool = True,
 ) -> tuple[list[Volume], list[dict[str, Any]]]:
     """One acquired patient per truth (``out/<truth name>/``); returns them and their reports."""
@@ -114,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="plus", choices=("plus", "sdw"), help="reconstruction (default plus: linear splat + STICK)")
     p.add_argument("--bone-gray", type=float, default=None, help=f"bone threshold (default the truth's {100 * BONE_QUANTILE:g}th percentile)")
     add_plan_arguments(p)
-    p.add_argument("--image-pixels", type=int, default=320, help="rows = columns of the recorded 80 mm x 80 mm frames (default 320: 0.25 mm)")
+    add_probe_arguments(p)
     p.add_argument("--out", default="results/acquired")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -132,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     patients, reports = acquire_patients(truths, out / "patients", plan_from_arguments(args), robot=args.acquire_robot,
                                          method=args.method, seed=args.seed, bone_gray=args.bone_gray,
-                                         probe=LinearProbe(shape=(args.image_pixels,) * 2), progress=not args.no_progress)
+                                         probe=recording_probe(args.probe, args.image_pixels), progress=not args.no_progress)
     policies: list[tuple[EvalPolicy, str, str]] = [(make_baseline(n), n, "baseline") for n in dict.fromkeys(args.policy or ["expert"])]
     for spec in args.checkpoint:
         label, path = parse_checkpoint_spec(spec)

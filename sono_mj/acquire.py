@@ -42,11 +42,12 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
-from sono_mj.exceptions import ConfigurationError
-from sono_mj.imaging import LinearProbe, sample_image
+from sono_mj.exceptions import ConfigurationError, ImagingError
+from sono_mj.imaging import ConvexProbe, LinearProbe, make_probe, sample_image
 from sono_mj.plus import read_device_set, read_sequence, write_sequence
 from sono_mj.pose import ProbePose
 from sono_mj.reconstruct import Reconstruction, reconstruct, save_reconstruction
+from sono_mj.scan_conversion import ScanConversion
 from sono_mj.surface import SurfaceMap, extract_surface
 from sono_mj.volume import Volume, load_volume
 
@@ -101,11 +102,18 @@ def plan_passes(volume: Volume, plan: SweepPlan) -> list[tuple[float, np.ndarray
     return [(float(x) * 1e-3, ys) for x in xs]
 
 
-def image_to_probe_mm(probe: LinearProbe) -> np.ndarray:
-    """PLUS ``ImageToProbe`` (mm per pixel): pixel (col i, row j) -> probe (0, y_P, z_P) of ``probe.plane_points``."""
-    rows, cols = probe.shape
-    sy, sz = probe.width / cols * 1e3, probe.depth / rows * 1e3
-    return np.array([[0.0, 0.0, 1.0, 0.0], [sy, 0.0, 0.0, 0.5 * sy - probe.width * 500.0], [0.0, sz, 0.0, 0.5 * sz], [0, 0, 0, 1.0]])
+def image_to_probe_mm(geometry: LinearProbe | ScanConversion) -> np.ndarray:
+    """PLUS ``ImageToProbe`` (mm per pixel): pixel (col i, row j) -> probe ``(0, y_P, z_P)``
+    of ``geometry.plane_points[j, i]``, read off the regular pixel grid (the linear probe's
+    image or a scan-converted convex one; a beam-space convex image is not affine)."""
+    if isinstance(geometry, ConvexProbe):
+        raise ImagingError("a beam-space convex image has no affine ImageToProbe: record ScanConversion(probe) images")
+    points = geometry.plane_points * 1e3
+    origin, along_col, along_row = points[0, 0], points[0, 1] - points[0, 0], points[1, 0] - points[0, 0]
+    j, i = np.indices(points.shape[:2])
+    if not np.allclose(points, origin + i[..., None] * along_col + j[..., None] * along_row, atol=1e-9):
+        raise ImagingError(f"{type(geometry).__name__}: pixels are not a regular grid; no affine ImageToProbe")
+    return np.array([[0.0, 0.0, 1.0, 0.0], [along_col[0], along_row[0], 0.0, origin[0]], [along_col[1], along_row[1], 0.0, origin[1]], [0, 0, 0, 1.0]])
 
 
 @dataclass
@@ -118,7 +126,7 @@ class Acquisition:
     timestamps: np.ndarray
     pass_index: np.ndarray
     move_ok: np.ndarray
-    probe: LinearProbe
+    probe: LinearProbe | ScanConversion
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -138,14 +146,20 @@ def _tracking_errors(true_poses: np.ndarray, timestamps: np.ndarray, pass_index:
     return tracked
 
 
-def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: LinearProbe | None = None, seed: int = 0, progress: bool = False) -> Acquisition:
+def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: LinearProbe | ConvexProbe | None = None, seed: int = 0,
+            progress: bool = False) -> Acquisition:
     """Sweep ``backend``'s probe over ``volume`` (the ground truth) and record every frame.
+
+    A convex probe's beam-space image is scan-converted (:class:`ScanConversion`, square
+    pixels of its depth step) before it is recorded, so that the recording has an affine
+    ``ImageToProbe`` and PLUS's clipping fan (``acq.probe`` is then the conversion).
 
     Each pass starts with ``backend.reset`` at its first point; every further frame is a
     ``backend.move`` to the next point. A move the robot refuses leaves the probe where it
     was: that frame is recorded at the pose reached (``move_ok`` False, counted).
     """
     probe = probe or LinearProbe(shape=(320, 320))
+    converter = ScanConversion(probe) if isinstance(probe, ConvexProbe) else None
     surface = extract_surface(volume)
     backend.load(volume, surface)
     rng = np.random.default_rng(seed)
@@ -160,7 +174,8 @@ def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: 
         for k, y in enumerate(ys):
             command = skin_pose(surface, x, float(y))
             result = backend.reset(command, rng) if k == 0 else backend.move(command)
-            images.append(sample_image(volume, result.achieved, probe))
+            image = sample_image(volume, result.achieved, probe)
+            images.append(converter.convert(image) if converter is not None else image)
             poses.append(result.achieved.matrix)
             stamps.append(p * 1000.0 + k / plan.rate_hz)
             passes.append(p)
@@ -176,7 +191,7 @@ def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: 
     info = {"plan": asdict(plan), "robot": getattr(backend, "name", "?"), "moves_refused": int(len(ok) - sum(ok))}
     if np.isfinite(forces).any():
         info["contact_force_n"] = {"median": float(np.nanmedian(forces)), "min": float(np.nanmin(forces)), "max": float(np.nanmax(forces))}
-    return Acquisition(np.array(images), true_poses, tracked, timestamps, pass_index, np.array(ok), probe, info)
+    return Acquisition(np.array(images), true_poses, tracked, timestamps, pass_index, np.array(ok), converter or probe, info)
 
 
 def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float, grid: Volume | None = None) -> tuple[Path, Path]:
@@ -199,6 +214,8 @@ def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float, g
         spacing = " ".join(f"{v:.9g}" for v in grid.spacing * 1e3)
         extent = " ".join(f"0 {n - 1}" for n in grid.shape)
         placement = f' OutputOrigin="{" ".join(f"{v:.9g}" for v in grid.origin * 1e3)}" OutputExtent="{extent}"'
+    if isinstance(acq.probe, ScanConversion):
+        placement += "".join(f' {k}="{v}"' for k, v in acq.probe.plus_fan().items())
     config = folder / "sweep_config.xml"
     config.write_text(
         '<PlusConfiguration version="2.1">\n  <CoordinateDefinitions>\n'
@@ -287,7 +304,7 @@ def acquire_patient(
     folder: str | Path,
     plan: SweepPlan = SweepPlan(),
     method: str = "sdw",
-    probe: LinearProbe | None = None,
+    probe: LinearProbe | ConvexProbe | None = None,
     seed: int = 0,
     same_grid: bool = True,
     progress: bool = False,
@@ -336,6 +353,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--stiffness", type=float, nargs=2, default=None, metavar=("TANGENTIAL", "NORMAL"), help="N/m (default the paper's 2000 50)")
     add_plan_arguments(p)
     p.add_argument("--method", default="sdw", choices=["sdw", "plus"], help="reconstruction (default the paper's sdw)")
+    add_probe_arguments(p)
     p.add_argument("--frames-grid", action="store_true", help="grid covering the frames instead of the truth's grid")
     p.add_argument("--bone-gray", type=float, default=None, help=f"bone echo threshold of the comparison (default: the truth's {100 * BONE_QUANTILE:g}th percentile)")
     p.add_argument("--seed", type=int, default=0)
@@ -344,11 +362,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     backend = make_robot(args.robot, tuple(args.stiffness) if args.stiffness else None)
     try:
         _, report = acquire_patient(truth, backend, args.out, plan_from_arguments(args), method=args.method, seed=args.seed,
-                                    same_grid=not args.frames_grid, progress=True, bone_gray=args.bone_gray)
+                                    probe=recording_probe(args.probe, args.image_pixels), same_grid=not args.frames_grid, progress=True, bone_gray=args.bone_gray)
     finally:
         backend.close()
     print(json.dumps(report, indent=2))
     return 0
+
+
+def recording_probe(kind: str = "linear", pixels: int = 320) -> LinearProbe | ConvexProbe:
+    """The recording probe: the 80 mm linear one, or the C5-1B-class convex one
+    (:class:`~sono_mj.imaging.ConvexProbe` defaults), on ``pixels`` x ``pixels`` (beam space for the convex)."""
+    return make_probe(kind, shape=(int(pixels), int(pixels)))
 
 
 PLAN_FIELDS = ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms")
@@ -360,6 +384,12 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
     for name in PLAN_FIELDS:
         kind = int if name == "passes" else float
         parser.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(defaults, name))
+
+
+def add_probe_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--probe", default="linear", choices=["linear", "convex"],
+                        help="recording probe: linear 80 x 80 mm, or convex (C5-1B class: R 50 mm, 70 deg, 90 mm; scan-converted)")
+    parser.add_argument("--image-pixels", type=int, default=320, help="rows = columns of each frame (beam space for the convex probe)")
 
 
 def plan_from_arguments(args: argparse.Namespace) -> SweepPlan:

@@ -67,13 +67,15 @@ ACCUMULATION_UNIT = 256.0
 
 # -- kernels (one frame at a time, voxel index = affine @ (col, row, 1)) --------------
 @numba.njit(cache=True, nogil=True)
-def _paste_nearest(image, rect, affine, vsum, wsum):
+def _paste_nearest(image, mask, rect, affine, vsum, wsum):
     nx, ny, nz = wsum.shape
     for j in range(rect[2], rect[3] + 1):
         bx = affine[0, 1] * j + affine[0, 2]
         by = affine[1, 1] * j + affine[1, 2]
         bz = affine[2, 1] * j + affine[2, 2]
         for i in range(rect[0], rect[1] + 1):
+            if not mask[j, i]:
+                continue
             ix = int(math.floor(bx + affine[0, 0] * i + 0.5))
             iy = int(math.floor(by + affine[1, 0] * i + 0.5))
             iz = int(math.floor(bz + affine[2, 0] * i + 0.5))
@@ -83,13 +85,15 @@ def _paste_nearest(image, rect, affine, vsum, wsum):
 
 
 @numba.njit(cache=True, nogil=True)
-def _paste_linear(image, rect, affine, vsum, wsum):
+def _paste_linear(image, mask, rect, affine, vsum, wsum):
     nx, ny, nz = wsum.shape
     for j in range(rect[2], rect[3] + 1):
         bx = affine[0, 1] * j + affine[0, 2]
         by = affine[1, 1] * j + affine[1, 2]
         bz = affine[2, 1] * j + affine[2, 2]
         for i in range(rect[0], rect[1] + 1):
+            if not mask[j, i]:
+                continue
             px = bx + affine[0, 0] * i
             py = by + affine[1, 0] * i
             pz = bz + affine[2, 0] * i
@@ -123,7 +127,7 @@ def _paste_linear(image, rect, affine, vsum, wsum):
 
 
 @numba.njit(cache=True, nogil=True)
-def _paste_sdw(image, rect, affine, spacing, radius, alpha, vsum, wsum):
+def _paste_sdw(image, mask, rect, affine, spacing, radius, alpha, vsum, wsum):
     nx, ny, nz = wsum.shape
     hx, hy, hz = radius / spacing[0], radius / spacing[1], radius / spacing[2]
     r2 = radius * radius
@@ -132,6 +136,8 @@ def _paste_sdw(image, rect, affine, spacing, radius, alpha, vsum, wsum):
         by = affine[1, 1] * j + affine[1, 2]
         bz = affine[2, 1] * j + affine[2, 2]
         for i in range(rect[0], rect[1] + 1):
+            if not mask[j, i]:
+                continue
             px = bx + affine[0, 0] * i
             py = by + affine[1, 0] * i
             pz = bz + affine[2, 0] * i
@@ -260,6 +266,19 @@ def clip_rectangle(config: ReconstructionConfig, frame_shape: tuple[int, int]) -
     return rect
 
 
+def fan_mask(config: ReconstructionConfig, frame_shape: tuple[int, int]) -> np.ndarray:
+    """``(rows, cols)`` uint8, 1 where a pixel lies inside the configuration's clipping fan
+    (PLUS's rule, :mod:`sono_mj.plus.config`); all ones without a fan."""
+    if config.fan_angles_deg is None:
+        return np.ones(frame_shape, dtype=np.uint8)
+    rows, cols = np.indices(frame_shape, dtype=float)
+    x, y = cols - config.fan_origin[0], rows - config.fan_origin[1]
+    left, right = sorted(np.tan(np.deg2rad(config.fan_angles_deg)))
+    r2 = x * x + y * y
+    inside = (y >= 0) & (x >= left * y) & (x <= right * y) & (r2 >= config.fan_radii[0] ** 2) & (r2 <= config.fan_radii[1] ** 2)
+    return inside.astype(np.uint8)
+
+
 def grid_from_frames(matrices: np.ndarray, rect: np.ndarray, spacing: np.ndarray) -> Grid:
     """The grid covering the clip rectangle's corners over all ``matrices`` (PLUS's rule)."""
     corners = np.array([[rect[a], rect[b], 0.0, 1.0] for a in (0, 1) for b in (2, 3)]).T
@@ -362,6 +381,7 @@ def reconstruct(
     alpha = float(alpha_mm) if alpha_mm is not None else 0.1 * float(grid.spacing.min())
     if method == "sdw" and not (radius > 0 and alpha > 0):
         raise SequenceError(f"sdw needs radius > 0 and alpha > 0 (mm), got {radius}, {alpha}")
+    mask = fan_mask(config, sequence.frame_shape)
     frames = np.flatnonzero(valid)
     iterator: Any = frames
     if progress:
@@ -373,11 +393,11 @@ def reconstruct(
         affine = grid.index_from_frame(matrices[n])
         image = sequence.images[n]
         if method == "sdw":
-            _paste_sdw(image, rect, affine, grid.spacing, radius, alpha, vsum, wsum)
+            _paste_sdw(image, mask, rect, affine, grid.spacing, radius, alpha, vsum, wsum)
         elif config.interpolation == "nearest":
-            _paste_nearest(image, rect, affine, vsum, wsum)
+            _paste_nearest(image, mask, rect, affine, vsum, wsum)
         else:
-            _paste_linear(image, rect, affine, vsum, wsum)
+            _paste_linear(image, mask, rect, affine, vsum, wsum)
     paste_s, paste_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     mean = np.divide(vsum, wsum, out=np.zeros_like(vsum), where=wsum > 0)
     if np.issubdtype(sequence.images.dtype, np.integer):

@@ -13,7 +13,7 @@ from scipy.ndimage import map_coordinates
 from sono_mj import load_volume
 from sono_mj.exceptions import SequenceError
 from sono_mj.plus import DeviceSet, ReconstructionConfig, StickFilling, TrackedSequence, read_device_set, read_sequence, write_sequence
-from sono_mj.reconstruct import STICKS, _fill_sticks, fill_sticks, main, reconstruct
+from sono_mj.reconstruct import STICKS, _fill_sticks, fan_mask, fill_sticks, main, reconstruct
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "plus_spine_phantom"
 RECORDING = DATA / "SpinePhantomFreehand.igs.mha"
@@ -247,3 +247,21 @@ def test_bad_reconstruction_requests():
     clipped = ReconstructionConfig((1.0,) * 3, clip_origin=(500, 0), clip_size=(10, 10))
     with pytest.raises(SequenceError, match=r"clip rectangle origin \(500, 0\)"):
         reconstruct(linear_sequence(), DeviceSet("c.xml", {"ImageToProbe": IMAGE_TO_PROBE}, clipped))
+
+
+@pytest.mark.parametrize("method", ["plus", "sdw"])
+def test_fan_clipping_keeps_only_the_pixels_inside_plus_fan(method):
+    """Inside PLUS's fan (apex (20, -5) px, -30..+20 deg, radii 10..30 px) the frames hold 50, outside 250."""
+    rows, cols, n = 31, 41, 6
+    mats = sweep(n, 1.0, rows, cols)
+    j, i = np.mgrid[0:rows, 0:cols].astype(float)
+    x, y = i - 20.0, j + 5.0
+    inside = (x >= np.tan(np.deg2rad(-30)) * y) & (x <= np.tan(np.deg2rad(20)) * y) & (np.hypot(x, y) >= 10) & (np.hypot(x, y) <= 30)
+    assert 0.2 < inside.mean() < 0.8
+    images = np.tile(np.where(inside, 50, 250).astype(np.uint8), (n, 1, 1))
+    fan = ReconstructionConfig((1.0,) * 3, fan_angles_deg=(20.0, -30.0), fan_origin=(20.0, -5.0), fan_radii=(10.0, 30.0))
+    np.testing.assert_array_equal(fan_mask(fan, (rows, cols)), inside)  # the angles in either order
+    rec = reconstruct(make_sequence(images, mats), DeviceSet("fan.xml", {"ImageToProbe": IMAGE_TO_PROBE}, fan), method=method)
+    assert set(np.unique(rec.data)) == {0, 50}
+    unclipped = reconstruct(make_sequence(images, mats), device_set(), method=method)
+    assert unclipped.data.max() == 250

@@ -12,6 +12,9 @@ OutputSpacing            voxel size (mm), 3 numbers                          req
 OutputOrigin             position of voxel (0, 0, 0) in the reference (mm)   from frames
 OutputExtent             6 ints ``i0 i1 j0 j1 k0 k1`` (inclusive)            from frames
 ClipRectangleOrigin/Size the pixels used, ``col row`` / ``cols rows``        whole frame
+FanAnglesDeg             fan clipping: ``left right`` angles (deg) from +row  no fan
+FanOriginPixel           the fan's apex, ``col row`` (pixels)                0 0
+FanRadiusStart/StopPixel the fan's radii (pixels)                            0 / 500
 Interpolation            ``LINEAR`` (trilinear splat) or ``NEAREST_NEIGHBOR`` LINEAR
 CompoundingMode          ``MEAN`` (the only mode implemented here)           MEAN
 FillHoles                ``ON``/``OFF``; ``<HoleFilling>`` holds the elements OFF
@@ -19,9 +22,11 @@ ImageCoordinateFrame     the frames' pixel frame                             Ima
 ReferenceCoordinateFrame the output frame                                    Reference
 =======================  ==================================================  ==========
 
+Fan clipping follows PLUS's paste rule: with ``x = col - col_o``, ``y = row - row_o``
+a pixel is used when ``y >= 0``, ``tan(left) <= x / y <= tan(right)`` and
+``start^2 <= x^2 + y^2 <= stop^2`` (square pixels; both angles 0 = no fan).
 Only ``STICK`` hole-filling elements (``StickLengthLimit``, ``NumberOfSticksToUse``), no
-fan clipping (``FanAnglesDeg``), no ``SkipInterval`` > 1 and no ``PixelRejectionThreshold``
-are implemented; a configuration asking for anything else
+``SkipInterval`` > 1 and no ``PixelRejectionThreshold`` are implemented; a configuration asking for anything else
 is refused with the attribute named, rather than reconstructed differently.
 """
 
@@ -54,6 +59,9 @@ class ReconstructionConfig:
     output_extent: tuple[int, int, int, int, int, int] | None = None
     clip_origin: tuple[int, int] = (0, 0)
     clip_size: tuple[int, int] | None = None
+    fan_angles_deg: tuple[float, float] | None = None
+    fan_origin: tuple[float, float] = (0.0, 0.0)
+    fan_radii: tuple[float, float] = (0.0, 500.0)
     interpolation: str = "linear"
     compounding: str = "mean"
     hole_filling: tuple[StickFilling, ...] = ()
@@ -105,8 +113,14 @@ def _reconstruction(element: ET.Element, where: str) -> ReconstructionConfig:
     if clip_size is not None and min(clip_size) <= 0:
         clip_size = None  # PLUS: a zero clip size means no clipping
     fan = _numbers(element, "FanAnglesDeg", 2, float, where) or _numbers(element, "FanAngles", 2, float, where)
-    if fan is not None and any(fan):
-        raise SequenceError(f"{where}: attribute 'FanAnglesDeg' (fan clipping) is not supported; scan-convert to a rectangular image")
+    if fan is not None and not (all(np.isfinite(fan)) and all(-90.0 < a < 90.0 for a in fan)):
+        raise SequenceError(f"{where}: attribute 'FanAnglesDeg' must be two angles in (-90, 90) deg, got {fan}")
+    fan_origin = _numbers(element, "FanOriginPixel", 2, float, where) or _numbers(element, "FanOrigin", 2, float, where) or (0.0, 0.0)
+    start = _numbers(element, "FanRadiusStartPixel", 1, float, where)
+    stop = _numbers(element, "FanRadiusStopPixel", 1, float, where) or _numbers(element, "FanDepth", 1, float, where)
+    fan_radii = (start[0] if start else 0.0, stop[0] if stop else 500.0)
+    if not (0.0 <= fan_radii[0] <= fan_radii[1]):
+        raise SequenceError(f"{where}: attributes 'FanRadiusStartPixel' / 'FanRadiusStopPixel' must satisfy 0 <= start <= stop, got {fan_radii}")
     skip = _numbers(element, "SkipInterval", 1, int, where)
     if skip is not None and skip[0] > 1:
         raise SequenceError(f"{where}: attribute 'SkipInterval' = {skip[0]} is not supported (every valid frame is used)")
@@ -134,6 +148,9 @@ def _reconstruction(element: ET.Element, where: str) -> ReconstructionConfig:
         output_extent=extent,
         clip_origin=_numbers(element, "ClipRectangleOrigin", 2, int, where) or (0, 0),
         clip_size=clip_size,
+        fan_angles_deg=tuple(fan) if fan is not None and any(fan) else None,  # type: ignore[arg-type]
+        fan_origin=tuple(fan_origin),  # type: ignore[arg-type]
+        fan_radii=fan_radii,
         interpolation=_choice(element, "Interpolation", {"LINEAR": "linear", "NEAREST_NEIGHBOR": "nearest"}, "linear", where),
         compounding=compounding,
         hole_filling=tuple(elements),
