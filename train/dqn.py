@@ -85,6 +85,10 @@ class Config:
     resume: bool = _arg(False, "continue the run in --run-dir from its latest checkpoint")
     num_envs: int = _arg(1, "parallel environments (worker processes when > 1)")
     vector: str = _arg("async", "vector env kind when num_envs > 1", choices=("async", "sync"))
+    actors: int = _arg(0, "Ray actors stepping --num-envs environments each for this learner (Ape-X layout, train/distributed.py; 0: none)")
+    address: str | None = _arg(None, "Ray cluster of the actors: auto or ray://HOST:PORT (default: a local one)", type=str)
+    actor_chunk: int = _arg(10, "interaction steps per environment in one request to an actor")
+    actor_sync: int = _arg(10, "training steps between refreshes of the actors' Q-networks (K)")
     threads: int = _arg(0, "torch CPU threads (0: torch's default)")
     channels_last: bool = _arg(True, "NHWC memory layout for the networks (faster convolutions on CPU)")
     amp: str = _arg("off", "autocast the forward passes of the updates", choices=("off", "bf16", "fp16"))
@@ -512,6 +516,34 @@ def epsilon_greedy(policy: GreedyQPolicy, obs: np.ndarray, epsilon: float, rng: 
     return np.where(explore, random_actions, policy(obs))
 
 
+def collect_step(rollout: Rollout, act_rng: np.random.Generator, cfg: Config, epsilon: float | None = None,
+                 policy: GreedyQPolicy | None = None, expert: Any = None, updates: int = 0) -> tuple[int, list[dict[str, Any]]]:
+    """Lines 12-20 of Algorithm 1 for every environment of ``rollout``: act, observe, store
+    (the one collection step: the trainer's and each Ray actor's, train/distributed.py).
+
+    With ``expert``, a demonstration: the expert's action, executed as a random one with
+    probability ``cfg.demo_epsilon`` (DART) and stored with the expert's label; otherwise
+    epsilon-greedy on ``policy`` (labelled by the expert with ``cfg.expert_labels``).
+    ``updates`` (training steps so far) is for :meth:`train.distributed.ActorPool.collect`,
+    which has this signature. Returns the interaction steps taken and the finished episodes.
+    """
+    envs = rollout.envs
+    num_actions = int(envs.single_action_space.n)
+    if expert is not None:
+        labels = expert(rollout.obs, envs)
+        actions = labels
+        if cfg.demo_epsilon > 0:
+            # off the expert's path, labelled by the expert: the states a policy that
+            # errs reaches (cycles, overshoots) get a way back (Laskey et al. 2017, DART)
+            noise = act_rng.random(len(labels)) < cfg.demo_epsilon
+            actions = np.where(noise, act_rng.integers(0, num_actions, size=len(labels)), labels)
+    else:
+        actions = epsilon_greedy(policy, rollout.obs, epsilon, act_rng, num_actions)
+        labels = np.asarray(envs.call("expert_action"), dtype=np.int64) if cfg.expert_labels else None
+    _, finished = rollout.step(actions, labels)
+    return envs.num_envs, finished
+
+
 def load_q_network(path: str | Path, map_location: str | torch.device = "cpu") -> SonoNet16:
     """The trained Q-network from a run directory, its ``q_network.pt`` or a checkpoint
     directory, through :func:`train.checkpoint.load_trained_network` (the one loader)."""
@@ -667,7 +699,12 @@ def train(cfg: Config) -> dict[str, Any]:
     atomic_write_bytes(run_dir / "config.json", json.dumps(resolved, indent=2).encode())
 
     # -- line 1-3 of Algorithm 1: environments, networks, memory
-    envs = make_vector_env(cfg, mode="train")
+    pool = None
+    if cfg.actors > 0:  # the environments step in Ray actors (Ape-X layout)
+        from train.distributed import ActorPool
+
+        pool = ActorPool(cfg)
+    envs = make_vector_env(cfg, mode="train") if pool is None else pool
     num_actions = int(envs.single_action_space.n)
     q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm,
                       action_code=cfg.action_code).to(device)
@@ -677,7 +714,7 @@ def train(cfg: Config) -> dict[str, Any]:
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.pretrain_lr)
     scaler = torch.amp.GradScaler(device.type) if cfg.amp == "fp16" else None
     frame_shape = tuple(int(n) for n in envs.single_observation_space.shape[1:])  # image rows (+ the action code row)
-    replay = ReplayMemory(cfg.buffer_size, frame_shape, cfg.frame_stack, cfg.num_envs, seed=cfg.seed)
+    replay = ReplayMemory(cfg.buffer_size, frame_shape, cfg.frame_stack, envs.num_envs, seed=cfg.seed)
     act_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([2, cfg.seed])))
     aug_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, cfg.seed])))
     augment = None
@@ -691,7 +728,8 @@ def train(cfg: Config) -> dict[str, Any]:
     c = {"phase": "demos", "demo_steps": 0, "pretrain_steps": 0, "global_step": 0, "train_steps": 0,
          "pending_updates": 0, "transitions": 0, "episodes": 0, "curve_next": 0}
     recent: list[dict[str, Any]] = []  # last finished training episodes (progress bar)
-    rollout = Rollout(envs, seed=cfg.seed, purpose=TRAIN_SEEDS, replay=replay)
+    rollout = Rollout(envs, seed=cfg.seed, purpose=TRAIN_SEEDS, replay=replay) if pool is None else pool.attach(replay)
+    collect = collect_step if pool is None else pool.collect
 
     if ckpt_path is not None:
         state, saved_replay = load_checkpoint(ckpt_path, map_location=device)
@@ -745,18 +783,11 @@ def train(cfg: Config) -> dict[str, Any]:
             expert = ExpertPolicy()
             bar = _progress(cfg.pretrain_demos, c["demo_steps"], "demonstrations", cfg.progress)
             while c["demo_steps"] < cfg.pretrain_demos and not stop.requested:
-                demo_actions = expert(obs, envs)
-                executed = demo_actions
-                if cfg.demo_epsilon > 0:
-                    # off the expert's path, labelled by the expert: the states a policy that
-                    # errs reaches (cycles, overshoots) get a way back (Laskey et al. 2017, DART)
-                    noise = act_rng.random(len(demo_actions)) < cfg.demo_epsilon
-                    executed = np.where(noise, act_rng.integers(0, num_actions, size=len(demo_actions)), demo_actions)
-                obs, finished = rollout.step(executed, demo_actions)
-                c["demo_steps"] += cfg.num_envs
-                c["transitions"] += cfg.num_envs
+                n, finished = collect(rollout, act_rng, cfg, expert=expert)
+                c["demo_steps"] += n
+                c["transitions"] += n
                 log_episodes(finished, "demo", c["demo_steps"])
-                bar.update(cfg.num_envs)
+                bar.update(n)
             bar.close()
             if not stop.requested:
                 c["phase"] = "pretrain"
@@ -853,20 +884,18 @@ def train(cfg: Config) -> dict[str, Any]:
                     break
                 # line 12-20: act, observe, store
                 eps = epsilon_at(c["global_step"], cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps)
-                actions = epsilon_greedy(policy, obs, eps, act_rng, num_actions)
-                labels = np.asarray(envs.call("expert_action"), dtype=np.int64) if cfg.expert_labels else None
-                obs, finished = rollout.step(actions, labels)
+                n, finished = collect(rollout, act_rng, cfg, epsilon=eps, policy=policy, updates=c["train_steps"])
                 prev = c["global_step"]
-                c["global_step"] += cfg.num_envs
-                c["transitions"] += cfg.num_envs
+                c["global_step"] += n
+                c["transitions"] += n
                 log_episodes(finished, "episode", c["global_step"])
                 recent = (recent + finished)[-20:]
                 if c["transitions"] >= starts:
                     c["pending_updates"] += c["global_step"] // cfg.train_frequency - prev // cfg.train_frequency
                 if c["global_step"] // cfg.checkpoint_interval > prev // cfg.checkpoint_interval:
                     checkpoint(f"step_{c['global_step']:09d}")
-                bar.update(cfg.num_envs)
-                if finished or c["global_step"] % 50 < cfg.num_envs:
+                bar.update(n)
+                if finished or c["global_step"] % 50 < n:
                     succ = np.mean([ep["success"] for ep in recent]) if recent else float("nan")
                     bar.set_postfix(eps=f"{eps:.2f}", loss=f"{float(out.get('loss', float('nan'))):.3f}", succ=f"{succ:.2f}", upd=c["train_steps"])
             bar.close()
