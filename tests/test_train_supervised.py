@@ -58,3 +58,12 @@ def test_classifier_fits_the_states_it_is_trained_on(env: gym.Env) -> None:
     after = float(np.mean(predict(net, data["obs"]) == data["expert"]))
     assert losses[-1] < 0.5 * losses[0]
     assert after >= 0.9 and after > before
+
+
+def test_turned_round_turns_are_labelled_plus_rz_and_nothing_else_changes() -> None:
+    from train.supervised import turn_round_labels
+
+    data = {"expert": np.array([9, 8, 9, 2, 9, 1]), "heading_deg": np.array([170.0, -175.0, 100.0, 179.0, -151.0, 160.0])}
+    np.testing.assert_array_equal(turn_round_labels(data, 150.0), [8, 8, 9, 2, 8, 1])
+    np.testing.assert_array_equal(turn_round_labels(data, 0.0), data["expert"])  # off
+    np.testing.assert_array_equal(data["expert"], [9, 8, 9, 2, 9, 1])  # the expert's own labels are kept

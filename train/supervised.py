@@ -102,8 +102,25 @@ def heading_deg(probe: np.ndarray, goal: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(b[0] * a[1] - b[1] * a[0], b @ a)))
 
 
+#: The turns about the probe axis (``+rz``, ``-rz``; sono_mj.task.ACTION_NAMES).
+TURNS = (8, 9)
+
+
+def turn_round_labels(data: dict[str, np.ndarray], threshold_deg: float) -> np.ndarray:
+    """The expert's actions, except that where the probe is turned round by more than
+    ``threshold_deg`` from the goal's heading and the expert turns, the label is ``+rz``
+    whichever way is shorter: turned round, the shorter way hinges on a few degrees that the
+    images hardly show, so the plain labels flip from state to state and an imitator turns
+    back and forth; one fixed sense costs at most ``2 * (180 - threshold_deg)`` degrees more."""
+    labels = data["expert"].copy()
+    if threshold_deg > 0:
+        turned = (np.abs(data["heading_deg"]) > threshold_deg) & np.isin(labels, TURNS)
+        labels[turned] = TURNS[0]
+    return labels
+
+
 def concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {k: np.concatenate([a[k], b[k]]) for k in a}
+    return {k: np.concatenate([a[k], b[k]]) for k in a if k in b}
 
 
 def predict(net: torch.nn.Module, obs: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -168,7 +185,7 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
     n = len(data["expert"])
     steps = max(1, n // batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=epochs * steps)
-    labels = torch.from_numpy(data["expert"].astype(np.int64))
+    labels = torch.from_numpy(data.get("label", data["expert"]).astype(np.int64))
     losses = []
     for epoch in range(epochs):
         net.train()
@@ -233,6 +250,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
+    parser.add_argument("--turn-round-deg", type=float, default=0.0,
+                        help="label +rz where the probe is turned more than this from the goal's heading and the expert turns (0: off)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
     parser.add_argument("--extra-scans", type=int, default=0, help="further scans of each training subject (never a test volume)")
     parser.add_argument("--dagger-rounds", type=int, default=0)
@@ -273,6 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra = collect_states(train_env, args.dagger_states, greedy_behaviour(net, args.dagger_epsilon, args.seed + round_),
                                    0.0, args.seed + round_, progress, f"DAgger round {round_}")
             data = concat(data, extra)
+        data["label"] = turn_round_labels(data, args.turn_round_deg)
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
                                   args.seed + round_, progress, args.augment, int(args.action_code))
