@@ -56,9 +56,8 @@ def test_the_arm_collision_check_includes_the_body(scenes):
         if not hits:
             continue
         status = robot_contact_status(model, data)
-        assert status is not None and status[0] in ("collision", "self_collision")
-        if status[0] == "collision" and "trunk" in status[1]:
-            found += 1
+        assert status is not None and status[0] == "collision"  # the patient first
+        found += "trunk" in status[1]
         for i in hits:
             c = data.contact[i]
             inside = c.pos - (c.dist / 2) * c.frame[:3]  # a point of the penetration, not its surface midpoint

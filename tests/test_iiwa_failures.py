@@ -207,11 +207,16 @@ def test_an_obstacle_on_the_path_stops_the_move_at_the_step_it_is_hit():
     link7 = model.geom("link7_geom").id
     data.qpos[:] = path[len(path) // 2]
     mujoco.mj_kinematics(model, data)
-    axis = data.geom_xmat[link7].reshape(3, 3)[:, 2]
+    axis = data.xmat[model.body("link7").id].reshape(3, 3)[:, 2]  # joint 7's axis
     side = np.cross(axis, command.position - start.position)
     side /= np.linalg.norm(side)
+    # the collision polytope's outermost vertex towards that side, at mid-path
+    mesh = int(model.geom_dataid[link7])
+    verts = model.mesh_vert[model.mesh_vertadr[mesh] : model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+    world = data.geom_xpos[link7] + verts @ data.geom_xmat[link7].reshape(3, 3).T
+    outer = world[np.argmax(world @ side)]
     half = 1.5e-3  # a 3 mm cube overlapping the housing's side by 1 mm at mid-path
-    centre = data.geom_xpos[link7] + (model.geom_size[link7, 0] + half - 1e-3) * side
+    centre = outer + (half - 1e-3) * side
     free.close()
 
     backend = make_backend("iiwa", check_reachability=False,

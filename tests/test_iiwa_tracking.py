@@ -28,6 +28,7 @@ import sono_mj
 from sono_mj.backends import make_backend
 from sono_mj.pose import ProbePose, orientation_error
 from sono_mj.robot.kinematics import JOINT_LIMITS, JOINT_TORQUES, forward_kinematics
+from sono_mj.robot.scene import SceneOptions
 from sono_mj.task import apply_action
 from tests.test_iiwa_kinematics import curved_back
 
@@ -225,8 +226,12 @@ def scan_sequence(volume, surface, seed: int, count: int) -> tuple[ProbePose, li
 
 
 def test_the_torques_the_motion_needs_are_within_the_iiwa_limits():
+    """Frictionless skin here: with the gel friction (elliptic cone) the forward solver stops at
+    its tolerance on about half the steps (mj_inverse then differs by up to 0.25 N m), so the
+    inverse dynamics would not be an exact reference; 0.5 N of friction at the face changes
+    the joint torques by < 0.5 N m against peaks of tens of N m."""
     volume, surface = load("curved-back")
-    backend = make_backend("iiwa", check_reachability=False)
+    backend = make_backend("iiwa", check_reachability=False, scene_options=SceneOptions(contact_friction=0.0))
     backend.load(volume, surface)
     start, sequence = scan_sequence(volume, surface, seed=12, count=30)
     backend.reset(start, np.random.default_rng(0))

@@ -41,9 +41,9 @@ probe stays at (or returns to) its last valid pose, i.e. the robot state before 
   reconfiguration is possible (or ``reconfigure=False``), or the settled arm is outside a range;
 * ``"ik_not_converged"``: the IK did not converge within ``ik_iterations`` for another
   reason (singularity, a tilt the wrist cannot make);
-* ``"self_collision"``: two arm geoms (links, probe holder and handle) touch, and
-  ``"collision"``: an arm geom touches the patient, the bed or an obstacle -- at the IK
-  solution, at any physics step of the move or at the settled state;
+* ``"collision"``: an arm geom touches the patient, its body, the bed or an obstacle, and
+  (when none does) ``"self_collision"``: two arm geoms (links, probe holder and handle)
+  touch -- at the IK solution, at any physics step of the move or at the settled state;
 * ``"torque_limit"``: at a physics step a joint's actuators (servo, feedforward,
   Cartesian impedance and gravity compensation together) reach the published torque,
   where MuJoCo clamps them (``actuatorfrcrange``): the motors saturate;

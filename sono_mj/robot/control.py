@@ -186,15 +186,16 @@ def robot_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[str
 
 
 def robot_contact_status(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[str, str] | None:
-    """``("self_collision", detail)`` when two arm geoms touch, ``("collision", detail)`` when
-    an arm geom touches the patient or the bed, None without arm contacts (``detail`` names
-    the geoms, e.g. ``"link5_geom touches bed"``)."""
+    """``("collision", detail)`` when an arm geom touches the patient, its body, the bed or an
+    obstacle (first: touching the patient is the graver event), else ``("self_collision",
+    detail)`` when two arm geoms touch, None without arm contacts (``detail`` names the
+    geoms, e.g. ``"link5_geom touches bed"``)."""
     pairs = robot_contacts(model, data)
     if not pairs:
         return None
     robot = {model.geom(int(g)).name for g in np.flatnonzero(model.geom_contype == 2)}
-    own = [p for p in pairs if p[0] in robot and p[1] in robot]
-    status, (a, b) = ("self_collision", own[0]) if own else ("collision", pairs[0])
+    outside = [p for p in pairs if not (p[0] in robot and p[1] in robot)]
+    status, (a, b) = ("collision", outside[0]) if outside else ("self_collision", pairs[0])
     if b in robot and a not in robot:
         a, b = b, a
     return status, f"{a} touches {b}"
