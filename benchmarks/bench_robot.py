@@ -11,6 +11,13 @@ analytic curved back of the tests (1 mm voxels, 110 x 150 mm):
 * ``robot_action_cpu_ms_dynamic``: median process CPU time per dynamic action (less
   sensitive than wall time to other jobs on the machine);
 * ``robot_reconfigurations``: reconfigurations among the dynamic actions;
+* ``robot_action_cpu_ms_none`` and ``robot_action_cpu_ratio_dynamic_to_none``: the same in CPU
+  time, and the ratio of the two CPU medians;
+* ``env_step_ms_iiwa`` / ``env_step_ms_none`` (wall), ``env_step_cpu_ms_iiwa`` /
+  ``env_step_cpu_ms_none`` and ``env_step_cpu_ratio_iiwa_to_none``: a whole environment step
+  (task, move, image with the tissue compression, reward) with ``robot="iiwa"`` and with
+  ``robot="none"``, the same random actions from the same starts on the analytic phantom,
+  medians in one run;
 * ``robot_ik_ms_per_target`` and ``robot_ik_iterations``: mink IK alone per commanded pose;
 * ``robot_mj_step_us``: one physics step of the scene with the probe in contact;
 * ``robot_sim_steps_per_action``: physics steps per dynamic action;
@@ -69,6 +76,34 @@ def _median_ms(times: list[float]) -> float:
     return round(float(np.median(times)) * 1e3, 4)
 
 
+def _env_steps(episodes: int, steps: int) -> dict:
+    """Median wall and CPU time of ``env.step`` with the iiwa and without a robot (same actions,
+    same starts) on the analytic phantom with a goal (seed 0, 1 mm)."""
+    from sono_mj.env import ProbeNavEnv
+    from sono_mj.phantom import make_phantom
+
+    volume = make_phantom(voxel_mm=1.0, seed=0)
+    out = {}
+    actions = np.random.default_rng(1).integers(0, 10, (episodes, steps))
+    for robot in ("iiwa", "none"):
+        env = ProbeNavEnv(volumes=[volume], robot=robot, max_steps=steps + 1)
+        wall, cpu = [], []
+        for e in range(episodes):
+            env.reset(seed=e)
+            for a in actions[e]:
+                t, c = time.perf_counter(), time.process_time()
+                _, _, terminated, truncated, _ = env.step(int(a))
+                wall.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
+                if terminated or truncated:
+                    break
+        env.close()
+        out[f"env_step_ms_{robot}"] = _median_ms(wall)
+        out[f"env_step_cpu_ms_{robot}"] = _median_ms(cpu)
+    out["env_step_cpu_ratio_iiwa_to_none"] = round(out["env_step_cpu_ms_iiwa"] / max(out["env_step_cpu_ms_none"], 1e-6), 1)
+    return out
+
+
 def run(quick: bool = False) -> dict:
     from sono_mj.backends import make_backend
 
@@ -103,6 +138,7 @@ def run(quick: bool = False) -> dict:
                     reconfigured += bool(result.info.get("reconfigured"))
         key = {"iiwa": "dynamic", "iiwa-kinematic": "kinematic", "none": "none"}[name]
         out[f"robot_action_ms_{key}"] = _median_ms(times)
+        out[f"robot_action_cpu_ms_{key}"] = _median_ms(cpu)
         if name == "iiwa":
             out["robot_action_ms_dynamic_p90"] = round(float(np.percentile(times, 90)) * 1e3, 3)
             out["robot_action_cpu_ms_dynamic"] = _median_ms(cpu)
@@ -115,6 +151,9 @@ def run(quick: bool = False) -> dict:
             out["robot_actions"] = len(times)
 
     out["robot_action_ratio_dynamic_to_none"] = round(out["robot_action_ms_dynamic"] / max(out["robot_action_ms_none"], 1e-6), 1)
+    out["robot_action_cpu_ratio_dynamic_to_none"] = round(
+        out["robot_action_cpu_ms_dynamic"] / max(out["robot_action_cpu_ms_none"], 1e-6), 1)
+    out.update(_env_steps(2 if quick else 6, 20))
 
     # IK alone, from the settled joints of each commanded pose's predecessor
     ik, ctrl = dynamic.ik, dynamic.ctrl
