@@ -136,6 +136,10 @@
   <contact>
     <!-- the base is welded to the world, so MuJoCo's parent-child filter does not apply -->
     <exclude body1="base" body2="link1"/>
+    <!-- links 5 and 7 (the wrist's ends): within joint 6's +-120 deg they cannot touch on the real
+         arm, but their convex collision polytopes fill link 5's fork and do (30 deg tilts with the
+         wrist bent); pairs further apart are checked -->
+    <exclude body1="link5" body2="link7"/>
   </contact>
 
   <actuator>
