@@ -25,7 +25,9 @@ analytic curved back of the tests (1 mm voxels, 110 x 150 mm):
 * tracking figures of the dynamic moves (median / max tangential mm, deg, |F - 5 N|).
 
 Timings are single-threaded wall time (``OMP/MKL`` threads do not matter: MuJoCo and
-daqp run on one core). ``python -m benchmarks.bench_robot [--quick]`` prints the JSON.
+daqp run on one core). ``python -m benchmarks.bench_robot [--quick]`` prints the JSON;
+``--cohort N`` instead prints the tracking and force of the arm on the first N volumes of
+the cohort's intra test split (1 mm; :func:`cohort_tracking`).
 """
 
 from __future__ import annotations
@@ -183,5 +185,37 @@ def run(quick: bool = False) -> dict:
     return out
 
 
+def cohort_tracking(volumes: int = 3, actions: int = 40) -> list[dict]:
+    """Per cohort test volume: random actions (as :func:`run`) from a random start, the worst
+    settled tangential error (mm), orientation error (deg) and the contact-force range (N)."""
+    from sono_mj.backends import make_backend
+    from sono_mj.env import default_volumes
+    from sono_mj.surface import extract_surface
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for volume in default_volumes("intra", "test", voxel_mm=1.0)[:volumes]:
+        surface = extract_surface(volume)
+        backend = make_backend("iiwa", check_reachability=False)
+        backend.load(volume, surface)
+        tang, deg, force = [], [], []
+        for start, seq in _commands(volume, surface, rng, actions):
+            backend.reset(start, rng)
+            for commanded in seq:
+                info = backend.move(commanded).info
+                if info["robot_status"] == "ok":
+                    tang.append(info["tangential_error_mm"])
+                    deg.append(info["tracking_error_deg"])
+                    force.append(info["contact_force"])
+        backend.close()
+        rows.append({"volume": volume.name, "moves": len(tang), "tangential_mm_max": round(max(tang), 3),
+                     "orientation_deg_max": round(max(deg), 3), "force_n": [round(min(force), 2), round(max(force), 2)]})
+    return rows
+
+
 if __name__ == "__main__":
-    print(json.dumps(run(quick="--quick" in sys.argv[1:]), indent=2))
+    args = sys.argv[1:]
+    if "--cohort" in args:
+        print(json.dumps(cohort_tracking(int(args[args.index("--cohort") + 1])), indent=2))
+    else:
+        print(json.dumps(run(quick="--quick" in args), indent=2))
