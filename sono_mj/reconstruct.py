@@ -160,8 +160,8 @@ def _paste_sdw(image, mask, rect, affine, spacing, radius, alpha, vsum, wsum):
 def _fill_sticks(values, acc, near, sticks, limit, n_use, out):
     """PLUS's STICK filling of the voxels with ``acc`` < 256 (``acc``: fixed-point weights).
 
-    ``near``: False where no voxel with weight lies within ``limit - 1`` steps along any
-    axis (no stick can reach such a hole: it stays 0 without searching)."""
+    ``near``: False where no stick can span the hole (see :func:`fill_sticks`): it stays 0
+    without searching."""
     nx, ny, nz = values.shape
     n_sticks = sticks.shape[0]
     stick_values = np.zeros(n_sticks)
@@ -231,9 +231,11 @@ def _fill_sticks(values, acc, near, sticks, limit, n_use, out):
 
 def fill_sticks(values: np.ndarray, acc: np.ndarray, length_limit: int, sticks_to_use: int) -> np.ndarray:
     """One STICK hole-filling pass (see the module docstring) over ``values`` with the
-    fixed-point weights ``acc``; the holes farther than ``length_limit - 1`` steps (in
-    every axis) from any voxel with weight are left 0 without a search."""
-    near = ndimage.maximum_filter(acc > 0, size=2 * length_limit - 1, mode="constant")
+    fixed-point weights ``acc``. A stick spans the hole with ``fwd + rvs <= length_limit - 1``
+    steps, and a hole ``d`` steps (Chebyshev) from the nearest voxel with weight has
+    ``fwd, rvs >= d``: holes with ``d > (length_limit - 1) // 2`` are left 0 without a search."""
+    reach = (int(length_limit) - 1) // 2
+    near = ndimage.maximum_filter(acc > 0, size=2 * reach + 1, mode="constant")
     out = np.zeros_like(values, dtype=np.float64)
     _fill_sticks(values.astype(np.float64), acc.astype(np.float64), near, STICKS, int(length_limit), int(sticks_to_use), out)
     return out

@@ -183,8 +183,11 @@ def test_stick_filling_hand_computed():
 def test_stick_filling_skips_only_holes_no_stick_reaches():
     """Skipping the holes far from data changes nothing: the full search over every hole agrees."""
     rng = np.random.default_rng(3)
-    acc = np.where(rng.random((30, 24, 20)) < 0.01, rng.choice([100.0, 256.0, 700.0], size=(30, 24, 20)), 0.0)
+    acc = np.where(rng.random((30, 24, 20)) < 0.003, rng.choice([100.0, 256.0, 700.0], size=(30, 24, 20)), 0.0)
+    acc[2, 2, 2] = acc[2, 2, 10] = 256.0  # 8 steps apart: the middle hole, 4 from both, is spanned at limit 9
+    acc[2, 2, 3:10] = 0.0
     values = np.where(acc > 0, rng.integers(1, 255, size=acc.shape), 0).astype(np.float64)
+    assert fill_sticks(values, acc, 9, 1)[2, 2, 6] > 0
     for limit, use in [(9, 1), (4, 3)]:
         everywhere = np.zeros_like(values)
         _fill_sticks(values, acc, np.ones(acc.shape, dtype=bool), STICKS, limit, use, everywhere)
