@@ -20,7 +20,7 @@ from gymnasium import spaces
 from sono_mj.backends import MoveResult, make_backend
 from sono_mj.compression import probe_image
 from sono_mj.exceptions import ConfigurationError, GoalError
-from sono_mj.imaging import IMAGE_SHAPE, make_probe, sample_image
+from sono_mj.imaging import IMAGE_SHAPE, make_probe
 from sono_mj.pose import ProbePose
 from sono_mj.surface import SurfaceMap, extract_surface
 from sono_mj.task import NUM_ACTIONS, NavigationTask, TaskConfig
@@ -270,7 +270,9 @@ class ProbeNavEnv(gym.Env):
 
     def goal_image(self) -> np.ndarray:
         """The image at the goal pose of the current volume."""
-        return sample_image(self.volume, self.volume.goal, self.probe)  # type: ignore[arg-type]
+        # under the robot's nominal press the goal's tissue is compressed as the probe's is
+        nominal = getattr(self.backend, "nominal_contact", None)
+        return probe_image(self.volume, self.volume.goal, self.probe, nominal() if nominal else {})[0]  # type: ignore[arg-type]
 
     def _confidence(self, image: np.ndarray) -> float | None:
         if self._confidence_solver is None:

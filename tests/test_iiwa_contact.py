@@ -91,6 +91,16 @@ def test_pressing_10_n_compresses_the_image_against_5_n(env):
     np.testing.assert_array_equal(image0, sample_image(env.unwrapped.volume, start, env.unwrapped.probe))
 
 
+def test_the_goal_image_is_compressed_as_under_the_nominal_press(env):
+    """SSIM and goal images compare like with like: the goal's tissue under 5 N, not undeformed."""
+    _start(env)
+    base = env.unwrapped
+    goal = base.volume.goal
+    expected = sample_image(base.volume, goal, base.probe, depth_map(5.0 / 1500.0, 0.030))
+    np.testing.assert_array_equal(base.goal_image(), expected)
+    assert np.abs(expected.astype(float) - sample_image(base.volume, goal, base.probe)).mean() > 2.0
+
+
 def test_lifting_off_blanks_the_image_and_the_episode_goes_on(env):
     start = _start(env)
     backend = env.unwrapped.backend

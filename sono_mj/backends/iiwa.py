@@ -275,6 +275,12 @@ class IiwaBackend:
             self.ctrl.press_depth = self.options.press_force / self.options.k_normal
             self.data.ctrl[self.ctrl.cart[2]] = -self.ctrl.press_depth
 
+    def nominal_contact(self) -> dict[str, float]:
+        """The tissue's state under the nominal press (``indentation_mm``, ``compression_depth_mm``):
+        the environment's goal image is compressed by it, as the probe's images are."""
+        return {"indentation_mm": self.tissue.indentation(self.press_force) * 1e3,
+                "compression_depth_mm": self.tissue.layer_depth * 1e3}
+
     # ------------------------------------------------------------------ loading --------
     @staticmethod
     def _key(volume: "Volume", surface: "SurfaceMap") -> tuple:
