@@ -68,10 +68,9 @@ def test_plus_fan_attributes_clip_the_same_pixels():
 
 def test_converted_volume_image_matches_direct_cartesian_sampling():
     """A volume linear in the world: scan-converting the beam-space image = sampling the Cartesian pixels directly."""
-    n = 201
-    xs = (np.arange(n) - 100) * 1e-3
+    xs = (np.arange(101) - 50) * 2e-3  # 2 mm voxels: trilinear sampling of a linear field is exact anyway
     gx, gy, gz = np.meshgrid(xs, xs, xs, indexing="ij")
-    volume = Volume(100.0 + 300.0 * gx + 200.0 * gy - 400.0 * gz, np.full(3, 1e-3), origin=np.full(3, -0.1))
+    volume = Volume(100.0 + 300.0 * gx + 200.0 * gy - 400.0 * gz, np.full(3, 2e-3), origin=np.full(3, -0.1))
     pose = ProbePose(np.array([0.004, -0.003, 0.06]), np.diag([1.0, -1.0, -1.0]))  # looking down -z
     conv = ScanConversion(PROBE)
     direct = sample_plane(volume, pose, conv)  # the Cartesian image is itself a probe geometry
