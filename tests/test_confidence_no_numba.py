@@ -16,7 +16,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 HIDE_NUMBA = "import sys\nfor _name in ('numba', 'llvmlite'):\n    sys.modules[_name] = None\n"
 #: Modules that need numba by design: the compiled solver and the PLUS reconstruction tool.
-NUMBA_MODULES = {"sono_mj.simd", "sono_mj.multifrontal", "sono_mj.confidence_kernels", "sono_mj.reconstruct"}
+NUMBA_MODULES = {"sono_mj.simd", "sono_mj.multifrontal", "sono_mj.confidence_kernels", "sono_mj.reconstruct",
+                 "sono_mj.acquire"}  # the sweep acquisition reconstructs what it records
 
 _IMPORTS = HIDE_NUMBA + """
 import importlib, json, pathlib, warnings
