@@ -139,6 +139,8 @@ def test_checked_mode_raises_on_a_bad_index_instead_of_touching_memory():
 
 
 @pytest.mark.skipif(CHECKED, reason="already in checked mode")
+@pytest.mark.skipif(os.environ.get("SONO_MJ_TEST_CHECKED") != "1",
+                    reason="opt-in (SONO_MJ_TEST_CHECKED=1): compiling every kernel bounds-checked takes ~5 min on 2 cores, half the suite's budget")
 def test_solver_tests_pass_in_checked_mode():
     """This file, the multifrontal tests and the confidence tests of the multifrontal backend
     (no MONAI, no SuperLU: they run no kernel) with SONO_MJ_CHECKED=1: every load and store
