@@ -46,7 +46,7 @@ import torch
 import torch.nn.functional as F
 
 import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
-from sono_mj.task import NUM_ACTIONS
+from sono_mj.task import ACTION_NAMES, NUM_ACTIONS
 from train.sononet import SonoNet16
 
 #: Bins of the distance to the goal along the spine (mm) for the per-bin figures.
@@ -102,8 +102,8 @@ def heading_deg(probe: np.ndarray, goal: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(b[0] * a[1] - b[1] * a[0], b @ a)))
 
 
-#: The turns about the probe axis (``+rz``, ``-rz``; sono_mj.task.ACTION_NAMES).
-TURNS = (8, 9)
+#: The turns about the probe axis, ``+rz`` first.
+TURNS = (ACTION_NAMES.index("+rz"), ACTION_NAMES.index("-rz"))
 
 
 def turn_round_labels(data: dict[str, np.ndarray], threshold_deg: float) -> np.ndarray:
@@ -120,7 +120,7 @@ def turn_round_labels(data: dict[str, np.ndarray], threshold_deg: float) -> np.n
 
 
 def concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {k: np.concatenate([a[k], b[k]]) for k in a if k in b}
+    return {k: np.concatenate([a[k], b[k]]) for k in a}
 
 
 def predict(net: torch.nn.Module, obs: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -156,15 +156,10 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
         f"{lo:g}-{hi:g}" if hi < 1e8 else f">{lo:g}": figures((dy >= lo) & (dy < hi)) for lo, hi in zip(DY_BINS_MM[:-1], DY_BINS_MM[1:])
     }
     heading = np.abs(data["heading_deg"])
-    everything["by_heading"] = {
-        name: figures(mask) for name, mask in (("aligned <45", heading < 45), ("transverse 45-135", (heading >= 45) & (heading <= 135)),
-                                               ("reversed >135", heading > 135))
-    }
+    bins = {"aligned <45": heading < 45, "transverse 45-135": (heading >= 45) & (heading <= 135), "reversed >135": heading > 135}
     far = dy >= DY_BINS_MM[-2]
-    everything["far_by_heading"] = {
-        name: figures(far & mask) for name, mask in (("aligned <45", heading < 45), ("transverse 45-135", (heading >= 45) & (heading <= 135)),
-                                                     ("reversed >135", heading > 135))
-    }
+    everything["by_heading"] = {name: figures(mask) for name, mask in bins.items()}
+    everything["far_by_heading"] = {name: figures(far & mask) for name, mask in bins.items()}
     translation = expert < 4
     everything["expert_translation"] = figures(translation)
     everything["expert_rotation"] = figures(~translation)
@@ -172,9 +167,10 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
 
 
 def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: int, lr: float, batch_size: int,
-                     seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0) -> list[float]:
-    """Cross-entropy on the expert's actions (``augment``: :class:`train.augment.Augmentation`
-    on every batch); returns the mean loss of each epoch."""
+                     seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0,
+                     labels: np.ndarray | None = None) -> list[float]:
+    """Cross-entropy on ``labels`` (default: the expert's actions; ``augment``:
+    :class:`train.augment.Augmentation` on every batch); returns the mean loss of each epoch."""
     from tqdm.auto import tqdm
 
     from train.augment import Augmentation
@@ -185,7 +181,7 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
     n = len(data["expert"])
     steps = max(1, n // batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=epochs * steps)
-    labels = torch.from_numpy(data.get("label", data["expert"]).astype(np.int64))
+    labels = torch.from_numpy((data["expert"] if labels is None else labels).astype(np.int64))
     losses = []
     for epoch in range(epochs):
         net.train()
@@ -292,10 +288,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra = collect_states(train_env, args.dagger_states, greedy_behaviour(net, args.dagger_epsilon, args.seed + round_),
                                    0.0, args.seed + round_, progress, f"DAgger round {round_}")
             data = concat(data, extra)
-        data["label"] = turn_round_labels(data, args.turn_round_deg)
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
-                                  args.seed + round_, progress, args.augment, int(args.action_code))
+                                  args.seed + round_, progress, args.augment, int(args.action_code),
+                                  turn_round_labels(data, args.turn_round_deg))
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
             "train_seen": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
