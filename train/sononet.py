@@ -16,6 +16,11 @@ convolution one more output channel, the state value ``V``, and returns
 the outputs, whose training-mode batch statistics standardise each action's Q-values
 over the minibatch (so the Q-values trained and the Q-values acted on, with running
 statistics, differ).
+
+``aux_outputs=K`` adds an auxiliary head, a linear map from the globally pooled features
+to ``K`` numbers (:meth:`SonoNet16.forward_aux`), trained on privileged targets that only
+the simulator knows (the goal's pose in the probe frame, :mod:`train.aux`); the Q-values
+never read it, so the agent still acts on images alone.
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ class SonoNet16(nn.Module):
         dueling: bool = False,
         head_norm: bool = True,
         action_code: bool = False,
+        aux_outputs: int = 0,
     ) -> None:
         super().__init__()
         self.in_channels = int(in_channels)
@@ -62,6 +68,7 @@ class SonoNet16(nn.Module):
         self.dueling = bool(dueling)
         self.head_norm = bool(head_norm)
         self.action_code = bool(action_code)
+        self.aux_outputs = int(aux_outputs)
         feats: list[nn.Module] = []
         c_in = self.in_channels
         for spec in layers:
@@ -82,6 +89,7 @@ class SonoNet16(nn.Module):
             nn.BatchNorm2d(c_out) if self.head_norm else nn.Identity(),
         )
         self.code_embedding = nn.Linear(self.in_channels * self.num_outputs, c_adapt) if self.action_code else None
+        self.aux_head = nn.Linear(c_in, self.aux_outputs) if self.aux_outputs else None
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -94,6 +102,16 @@ class SonoNet16(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._q_values(*self._features(x))
+
+    def forward_aux(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Q-values, auxiliary outputs)`` from one pass through the features."""
+        if self.aux_head is None:
+            raise ValueError("forward_aux needs a network built with aux_outputs > 0")
+        features, code = self._features(x)
+        return self._q_values(features, code), self.aux_head(features.mean(dim=(2, 3)))
+
+    def _features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         code = None
         if self.action_code:
             code = x[:, :, 0, : self.num_outputs].reshape(x.shape[0], -1)
@@ -103,7 +121,9 @@ class SonoNet16(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         if x.dtype == torch.uint8:
             x = x.float().div_(255.0)
-        x = self.features(x)
+        return self.features(x), code
+
+    def _q_values(self, x: torch.Tensor, code: torch.Tensor | None) -> torch.Tensor:
         if code is None:
             x = self.adaptation(x)
         else:
@@ -126,6 +146,8 @@ class SonoNet16(nn.Module):
             cfg["head_norm"] = False
         if self.action_code:
             cfg["action_code"] = True
+        if self.aux_outputs:
+            cfg["aux_outputs"] = self.aux_outputs
         return cfg
 
 

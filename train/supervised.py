@@ -47,6 +47,7 @@ import torch.nn.functional as F
 
 import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
 from sono_mj.task import ACTION_NAMES, NUM_ACTIONS
+from train.aux import POSE_TARGET_SIZE, aux_pose_loss, goal_in_probe
 from train.sononet import SonoNet16
 
 #: Bins of the distance to the goal along the spine (mm) for the per-bin figures.
@@ -73,6 +74,7 @@ def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, e
     scores = np.empty((num_states, NUM_ACTIONS), dtype=np.float32)
     offsets = np.empty((num_states, 3), dtype=np.float32)
     headings = np.empty(num_states, dtype=np.float32)
+    targets = np.empty((num_states, POSE_TARGET_SIZE), dtype=np.float32)
     episode = 0
     obs, info = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
     for n in tqdm(range(num_states), desc=desc, unit="state", disable=not progress, file=sys.stderr):
@@ -81,6 +83,7 @@ def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, e
         probe_pose, goal_pose = np.asarray(info["probe_pose"]), np.asarray(info["goal_pose"])
         offsets[n] = (probe_pose[:3, 3] - goal_pose[:3, 3]) * 1e3
         headings[n] = heading_deg(probe_pose[:3, :3], goal_pose[:3, :3])
+        targets[n] = goal_in_probe(probe_pose, goal_pose)
         if rng.random() < expert_prob:
             action = int(np.argmax(scores[n]))
         elif behaviour is None:
@@ -91,7 +94,8 @@ def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, e
         if terminated or truncated:
             episode += 1
             obs, info = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
-    return {"obs": obs_buf, "scores": scores, "expert": scores.argmax(axis=1), "offset_mm": offsets, "heading_deg": headings}
+    return {"obs": obs_buf, "scores": scores, "expert": scores.argmax(axis=1), "offset_mm": offsets, "heading_deg": headings,
+            "goal_in_probe": targets}
 
 
 def heading_deg(probe: np.ndarray, goal: np.ndarray) -> float:
@@ -168,9 +172,11 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
 
 def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: int, lr: float, batch_size: int,
                      seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0,
-                     labels: np.ndarray | None = None) -> list[float]:
+                     labels: np.ndarray | None = None, aux_weight: float = 0.0) -> list[float]:
     """Cross-entropy on ``labels`` (default: the expert's actions; ``augment``:
-    :class:`train.augment.Augmentation` on every batch); returns the mean loss of each epoch."""
+    :class:`train.augment.Augmentation` on every batch), plus ``aux_weight`` times the
+    auxiliary pose loss (:mod:`train.aux`; the network needs ``aux_outputs``); returns the
+    mean loss of each epoch."""
     from tqdm.auto import tqdm
 
     from train.augment import Augmentation
@@ -182,6 +188,7 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
     steps = max(1, n // batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=epochs * steps)
     labels = torch.from_numpy((data["expert"] if labels is None else labels).astype(np.int64))
+    aux_targets = torch.from_numpy(data["goal_in_probe"]) if aux_weight > 0 else None
     losses = []
     for epoch in range(epochs):
         net.train()
@@ -193,8 +200,12 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
             states = torch.from_numpy(data["obs"][idx])
             if augmentation is not None:
                 states = augmentation(states, rng)
-            logits = net(states.contiguous(memory_format=torch.channels_last))
-            loss = F.cross_entropy(logits, labels[idx])
+            states = states.contiguous(memory_format=torch.channels_last)
+            if aux_targets is None:
+                loss = F.cross_entropy(net(states), labels[idx])
+            else:
+                logits, aux = net.forward_aux(states)
+                loss = F.cross_entropy(logits, labels[idx]) + aux_weight * aux_pose_loss(aux, aux_targets[idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -248,6 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
     parser.add_argument("--turn-round-deg", type=float, default=0.0,
                         help="label +rz where the probe is turned more than this from the goal's heading and the expert turns (0: off)")
+    parser.add_argument("--aux-pose", type=float, default=0.0, metavar="W",
+                        help="weight of the auxiliary goal-in-probe-frame regression (train/aux.py; 0: off)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
     parser.add_argument("--extra-scans", type=int, default=0, help="further scans of each training subject (never a test volume)")
     parser.add_argument("--dagger-rounds", type=int, default=0)
@@ -277,7 +290,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
-    net = SonoNet16(4, NUM_ACTIONS, args.width, action_code=args.action_code)
+    net = SonoNet16(4, NUM_ACTIONS, args.width, action_code=args.action_code,
+                    aux_outputs=POSE_TARGET_SIZE if args.aux_pose > 0 else 0)
     if args.init:
         blob = torch.load(args.init, map_location="cpu", weights_only=True)
         net = SonoNet16(**blob["net_config"])
@@ -291,7 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
                                   args.seed + round_, progress, args.augment, int(args.action_code),
-                                  turn_round_labels(data, args.turn_round_deg))
+                                  turn_round_labels(data, args.turn_round_deg), args.aux_pose)
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
             "train_seen": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
