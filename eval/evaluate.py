@@ -310,6 +310,11 @@ def _paper_row(label: str, stats: tuple[tuple[float, float] | None, ...], succes
     return "| " + " | ".join(cells) + " |"
 
 
+def _interval(s: dict[str, Any]) -> str:
+    ci = s.get("success_ci95")
+    return "" if ci is None else f" [{100 * ci[0]:.0f}-{100 * ci[1]:.0f} %]"
+
+
 def _row_cells(label: str, s: dict[str, Any], prefix: Sequence[str] = ()) -> str:
     """One Markdown row of a summary (see :func:`eval.metrics.summarise`)."""
     if not s.get("cases"):
@@ -321,7 +326,7 @@ def _row_cells(label: str, s: dict[str, Any], prefix: Sequence[str] = ()) -> str
         _pm(s["position_error_mm"]["mean"], s["position_error_mm"]["std"], 2),
         _pm(s["orientation_error_deg"]["mean"], s["orientation_error_deg"]["std"], 2),
         _pm(s["ssim"]["mean"], s["ssim"]["std"], 2),
-        f"{100 * s['success_rate']:.0f} % ({s['successes']}/{s['cases']})",
+        f"{100 * s['success_rate']:.0f} % ({s['successes']}/{s['cases']}){_interval(s)}",
         f"{s['steps']['mean']:.1f}",
     ]
     return "| " + " | ".join(cells) + " |"
@@ -340,7 +345,7 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
         f"Test split of the {p['data']}, {len(p['volumes'])} volumes x {p['cases_per_volume']} seeded starts = "
         f"{p['cases']} cases (seed {p['seed']}); robot: `{p['robot']}`; test-time termination, at most "
         f"{p['max_steps']} steps. Errors from the achieved probe pose; success: {SUCCESS.success_rule()}; "
-        "mean ± sample standard deviation over the cases.",
+        "mean ± sample standard deviation over the cases; success rate with its 95 % Wilson interval in brackets.",
         "",
         HEADER,
         RULE,

@@ -18,7 +18,9 @@ Per episode (one test case):
 
 Over a set of cases (a row of the table): mean and standard deviation of each column
 (sample standard deviation, ``ddof=1``; 0 for a single case), the success rate as a
-fraction, and the mean number of steps.
+fraction with its 95 % Wilson score interval (``success_ci95``: with 24 cases a rate of
+21 % is anything from 9 % to 40 %, so two single runs that differ by a few cases do not
+differ), and the mean number of steps.
 """
 
 from __future__ import annotations
@@ -147,6 +149,15 @@ def mean_std(values: Iterable[float]) -> tuple[float, float]:
     return float(np.mean(v)), std
 
 
+def success_interval(successes: int, cases: int, confidence: float = 0.95) -> list[float]:
+    """Wilson score interval of a success rate ``successes / cases`` (Wilson 1927):
+    ``(p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``, by scipy."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(successes), int(cases)).proportion_ci(confidence_level=confidence, method="wilson")
+    return [float(ci.low), float(ci.high)]
+
+
 def summarise(cases: Sequence[EpisodeMetrics]) -> dict[str, Any]:
     """One row of the table: ``{column: {"mean", "std"}}``, ``success_rate``, counts."""
     if not cases:
@@ -157,6 +168,7 @@ def summarise(cases: Sequence[EpisodeMetrics]) -> dict[str, Any]:
         row[column] = {"mean": mean, "std": std}
     successes = sum(bool(c.success) for c in cases)
     row["success_rate"] = successes / len(cases)
+    row["success_ci95"] = success_interval(successes, len(cases))
     row["successes"] = successes
     row["cases"] = len(cases)
     changes = [c.mean_confidence_change for c in cases if c.mean_confidence_change is not None]

@@ -10,7 +10,7 @@ import pytest
 
 from eval.evaluate import TestCase as EvalCase
 from eval.evaluate import case_seed, evaluate, make_cases, make_env, markdown_table, write_outputs
-from eval.metrics import episode_metrics, image_ssim, is_success, mean_std, summarise
+from eval.metrics import episode_metrics, image_ssim, is_success, mean_std, success_interval, summarise
 from eval.policy import ExpertPolicy, RandomPolicy, parse_checkpoint_spec
 from sono_mj.phantom import make_phantom
 from sono_mj.pose import ProbePose, rotation_about
@@ -81,6 +81,14 @@ def test_episode_metrics_use_pose_errors_of_the_achieved_pose():
     assert mean_std([4.0]) == (4.0, 0.0)
     row = summarise([m, m])
     assert row["success_rate"] == 1.0 and row["position_error_mm"]["std"] == 0.0
+    assert row["success_ci95"] == pytest.approx(success_interval(2, 2))
+
+
+def test_success_interval_is_wilsons_score_interval():
+    # hand-computed: (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), z = 1.959964
+    assert success_interval(5, 24) == pytest.approx([0.0924, 0.4047], abs=1e-4)
+    assert success_interval(0, 24) == pytest.approx([0.0, 0.1380], abs=1e-4)
+    assert success_interval(24, 24) == pytest.approx([0.8620, 1.0], abs=1e-4)
 
 
 def _greedy_rollout(env, network, case) -> tuple[int, float, float]:
@@ -166,7 +174,7 @@ def test_tables_markdown_and_json(baseline_eval, tmp_path):
     md, js = write_outputs(baseline_eval, tmp_path / "out")
     text = md.read_text()
     assert "| Random |" in text and "| Expert (oracle) |" in text and "SonoRL w/ conf (paper)" in text
-    assert "100 % (6/6)" in text
+    assert "100 % (6/6) [61-100 %]" in text
     data = json.loads(js.read_text())
     assert data["protocol"]["cases"] == 6 and len(data["protocol"]["start_seeds"]) == 6
     assert [r["label"] for r in data["rows"]] == ["Random", "Expert (oracle)"]

@@ -571,6 +571,7 @@ def row_figures(summary: dict[str, Any]) -> dict[str, Any]:
         return {"cases": 0}
     return {
         "cases": summary["cases"], "successes": summary["successes"], "success_rate": summary["success_rate"],
+        "success_ci95": summary["success_ci95"],
         "position_error_mm": summary["position_error_mm"]["mean"], "orientation_error_deg": summary["orientation_error_deg"]["mean"],
         "improvement_per_step": summary["pose_improvement"]["mean"], "ssim": summary["ssim"]["mean"], "steps": summary["steps"]["mean"],
     }
@@ -949,7 +950,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"\ntest split ({cfg.setting}-patient, {summary['test']['greedy']['cases']} cases, robot {cfg.robot}), "
               "eval.evaluate's protocol:")
         for name, res in summary["test"].items():
-            print(f"  {name:7s} success {res['success_rate']:4.0%} ({res['successes']}/{res['cases']}), "
+            low, high = res["success_ci95"]
+            print(f"  {name:7s} success {res['success_rate']:4.0%} ({res['successes']}/{res['cases']}; 95 % interval "
+                  f"{low:.0%}-{high:.0%}), "
                   f"final error {res['position_error_mm']:.1f} mm / {res['orientation_error_deg']:.1f} deg")
     return 130 if summary["stopped_early"] else 0
 
