@@ -309,3 +309,25 @@ def test_learning_curve_and_final_test_split_evaluation(tmp_path: Path, monkeypa
     assert set(summary["test"]) == {"greedy", "random", "expert"}
     assert summary["test"]["expert"]["cases"] == 6 and summary["test"]["expert"]["success_rate"] > 0.5
     assert float(rows[-1]["success_rate"]) == summary["test"]["greedy"]["success_rate"]
+
+
+def test_init_network_starts_the_run_from_the_given_weights(tmp_path: Path) -> None:
+    from sono_mj.phantom import phantom_volumes
+    from sono_mj.volume import save_volume
+    from train.checkpoint import load_checkpoint
+    from train.dqn import main
+
+    torch.manual_seed(5)
+    source = SonoNet16(4, 10, 0.25, aux_outputs=9)  # an imitator with an auxiliary head (left behind)
+    torch.save({"net_config": source.config(), "state_dict": source.state_dict(), "image_shape": [32, 32], "frame_stack": 4},
+               tmp_path / "imitator.pt")
+    volume = str(save_volume(phantom_volumes(1)[0], tmp_path / "phantom.npz"))
+    args = ["--preset", "smoke", "--volumes", volume, "--no-progress", "--threads", "1", "--pretrain-demos", "40",
+            "--demo-init", "40", "--pretrain-updates", "2", "--iterations", "1", "--eval-episodes", "0", "--no-test-eval",
+            "--checkpoint-keep", "10"]
+    assert main([*args, "--run-dir", str(tmp_path / "run"), "--init-network", str(tmp_path / "imitator.pt")]) == 0
+    state, _ = load_checkpoint(tmp_path / "run" / "checkpoints" / "pretrain_000000000")  # before the first update
+    for key, value in state["q_net"].items():
+        torch.testing.assert_close(value, source.state_dict()[key], msg=key)
+    with pytest.raises(ConfigurationError, match=r"imitator\.pt.*width: 0\.25 there, 0\.5 here"):
+        main([*args, "--run-dir", str(tmp_path / "other"), "--width", "0.5", "--init-network", str(tmp_path / "imitator.pt")])

@@ -55,6 +55,7 @@ import torch.nn.functional as F
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
 from sono_mj.backends import use_headless_gl
+from sono_mj.exceptions import ConfigurationError
 from sono_mj.seeding import derived_seed
 from train.checkpoint import (atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, load_trained_network, rng_state,
                               save_checkpoint, set_rng_state)
@@ -124,6 +125,8 @@ class Config:
     demo_epsilon: float = _arg(0.0, "probability that a demonstration step executes a random action; the expert's action stays its label (DART)")
     pretrain_updates: int = _arg(10_000, "pre-training updates")
     pretrain_lr: float = _arg(1e-2, "pre-training learning rate")
+    init_network: str | None = _arg(None, "start the Q-network from this trained network (a run directory or q_network.pt of "
+                                    "train.supervised or train.dqn, e.g. an imitator); its architecture must match", type=str)
     margin: float = _arg(0.8, "DQfD large-margin l(a_E, a) for a != a_E")
     margin_weight: float = _arg(1.0, "weight of the large-margin term in pre-training")
     # -- learning from fewer samples (all off in the paper preset; docs/training.md measures each)
@@ -544,6 +547,22 @@ def collect_step(rollout: Rollout, act_rng: np.random.Generator, cfg: Config, ep
     return envs.num_envs, finished
 
 
+def load_initial_network(q_net: SonoNet16, path: str | Path) -> None:
+    """Copy the weights of the trained network at ``path`` into ``q_net`` (``--init-network``):
+    the same architecture (frames, actions, width, dueling, head norm, action code) or a
+    :class:`~sono_mj.exceptions.ConfigurationError` naming the file and the difference; an
+    auxiliary head of the source (``train.supervised --aux-pose``) is left behind."""
+    source, _ = load_trained_network(path)
+    wanted = {k: v for k, v in q_net.config().items() if k != "aux_outputs"}
+    found = {k: v for k, v in source.config().items() if k != "aux_outputs"}
+    if wanted != found:
+        differ = sorted(k for k in set(wanted) | set(found) if wanted.get(k) != found.get(k))
+        raise ConfigurationError(f"{path}: --init-network has another architecture than this run "
+                                 f"({', '.join(f'{k}: {found.get(k)} there, {wanted.get(k)} here' for k in differ)})")
+    state = {k: v for k, v in source.state_dict().items() if not k.startswith("aux_head.")}
+    q_net.load_state_dict(state)
+
+
 def load_q_network(path: str | Path, map_location: str | torch.device = "cpu") -> SonoNet16:
     """The trained Q-network from a run directory, its ``q_network.pt`` or a checkpoint
     directory, through :func:`train.checkpoint.load_trained_network` (the one loader)."""
@@ -709,6 +728,8 @@ def train(cfg: Config) -> dict[str, Any]:
     num_actions = int(envs.single_action_space.n)
     q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm,
                       action_code=cfg.action_code).to(device)
+    if cfg.init_network:
+        load_initial_network(q_net, cfg.init_network)
     if cfg.channels_last:
         q_net.channels_last()
     target_net = copy.deepcopy(q_net).eval()
