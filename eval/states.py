@@ -49,6 +49,8 @@ def score_networks(specs: Sequence[str], setting: str = "intra", states: int = 3
         label, path = parse_checkpoint_spec(spec)
         network, settings = load_trained_network(path)
         env_kwargs = {k: (tuple(settings[k]) if k == "image_shape" else settings[k]) for k in _ENV_SETTINGS if settings.get(k) is not None}
+        if not env_kwargs.get("action_code"):
+            env_kwargs.pop("action_code", None)  # off is the env's default: the same states
         voxel = float(voxel_mm if voxel_mm is not None else settings.get("voxel_mm", 0.5))
         key = json.dumps({"voxel_mm": voxel, **{k: list(v) if isinstance(v, tuple) else v for k, v in env_kwargs.items()}}, sort_keys=True)
         if key not in cache:
