@@ -99,6 +99,13 @@ class QNetworkPolicy:
 _ENV_SETTINGS = ("image_shape", "frame_stack", "probe", "action_code")
 
 
+def checkpoint_env_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
+    """The environment keyword arguments a trained network needs, from its run settings
+    (:func:`train.checkpoint.load_trained_network`); options left at the env's default
+    (no action code) are omitted."""
+    return {k: settings[k] for k in _ENV_SETTINGS if settings.get(k) not in (None, False)}
+
+
 def load_checkpoint_policy(path: str | Path, label: str | None = None, device: str = "cpu", threads: int | None = 1) -> QNetworkPolicy:
     """A greedy :class:`QNetworkPolicy` from a run of ``train/``.
 
@@ -114,8 +121,7 @@ def load_checkpoint_policy(path: str | Path, label: str | None = None, device: s
     network, settings = load_trained_network(path, map_location=device)
     if label is None:
         label = "SonoRL w/ conf" if settings.get("conf") else ("SonoRL w/o conf" if "conf" in settings else Path(path).name)
-    env_kwargs = {k: settings[k] for k in _ENV_SETTINGS if settings.get(k) is not None}
-    return QNetworkPolicy(network, label=label, env_kwargs=env_kwargs, device=device, threads=threads)
+    return QNetworkPolicy(network, label=label, env_kwargs=checkpoint_env_kwargs(settings), device=device, threads=threads)
 
 
 def parse_checkpoint_spec(spec: str) -> tuple[str | None, str]:

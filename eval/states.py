@@ -31,7 +31,7 @@ import numpy as np
 
 import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
 from eval.evaluate import add_data_arguments, data_from_arguments
-from eval.policy import _ENV_SETTINGS, parse_checkpoint_spec
+from eval.policy import checkpoint_env_kwargs, parse_checkpoint_spec
 
 
 def score_networks(specs: Sequence[str], setting: str = "intra", states: int = 3000, seed: int = 1000,
@@ -48,11 +48,9 @@ def score_networks(specs: Sequence[str], setting: str = "intra", states: int = 3
     for spec in specs:
         label, path = parse_checkpoint_spec(spec)
         network, settings = load_trained_network(path)
-        env_kwargs = {k: (tuple(settings[k]) if k == "image_shape" else settings[k]) for k in _ENV_SETTINGS if settings.get(k) is not None}
-        if not env_kwargs.get("action_code"):
-            env_kwargs.pop("action_code", None)  # off is the env's default: the same states
+        env_kwargs = checkpoint_env_kwargs(settings)
         voxel = float(voxel_mm if voxel_mm is not None else settings.get("voxel_mm", 0.5))
-        key = json.dumps({"voxel_mm": voxel, **{k: list(v) if isinstance(v, tuple) else v for k, v in env_kwargs.items()}}, sort_keys=True)
+        key = json.dumps({"voxel_mm": voxel, **env_kwargs}, sort_keys=True)
         if key not in cache:
             data_kwargs: dict[str, Any] = {"volumes": volumes} if volumes is not None else {"setting": setting, "split": "test", "voxel_mm": voxel}
             env = gym.make("SonoMJ/ProbeNav-v0", mode="train", **data_kwargs, **env_kwargs)
