@@ -318,16 +318,19 @@ def test_init_network_starts_the_run_from_the_given_weights(tmp_path: Path) -> N
     from train.dqn import main
 
     torch.manual_seed(5)
-    source = SonoNet16(4, 10, 0.25, aux_outputs=9)  # an imitator with an auxiliary head (left behind)
+    source = SonoNet16(4, 10, 0.25, aux_outputs=9, coord_conv=True)  # an imitator with an auxiliary head (left behind)
     torch.save({"net_config": source.config(), "state_dict": source.state_dict(), "image_shape": [32, 32], "frame_stack": 4},
                tmp_path / "imitator.pt")
     volume = str(save_volume(phantom_volumes(1)[0], tmp_path / "phantom.npz"))
     args = ["--preset", "smoke", "--volumes", volume, "--no-progress", "--threads", "1", "--pretrain-demos", "40",
             "--demo-init", "40", "--pretrain-updates", "2", "--iterations", "1", "--eval-episodes", "0", "--no-test-eval",
             "--checkpoint-keep", "10"]
-    assert main([*args, "--run-dir", str(tmp_path / "run"), "--init-network", str(tmp_path / "imitator.pt")]) == 0
+    assert main([*args, "--run-dir", str(tmp_path / "run"), "--coord-conv", "--init-network", str(tmp_path / "imitator.pt")]) == 0
     state, _ = load_checkpoint(tmp_path / "run" / "checkpoints" / "pretrain_000000000")  # before the first update
+    assert state["q_net"]["features.0.weight"].shape[1] == 6  # 4 frames + the row and column planes
     for key, value in state["q_net"].items():
         torch.testing.assert_close(value, source.state_dict()[key], msg=key)
     with pytest.raises(ConfigurationError, match=r"imitator\.pt.*width: 0\.25 there, 0\.5 here"):
-        main([*args, "--run-dir", str(tmp_path / "other"), "--width", "0.5", "--init-network", str(tmp_path / "imitator.pt")])
+        main([*args, "--run-dir", str(tmp_path / "other"), "--width", "0.5", "--coord-conv", "--init-network", str(tmp_path / "imitator.pt")])
+    with pytest.raises(ConfigurationError, match=r"imitator\.pt.*coord_conv"):
+        main([*args, "--run-dir", str(tmp_path / "plain"), "--init-network", str(tmp_path / "imitator.pt")])

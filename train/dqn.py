@@ -104,6 +104,7 @@ class Config:
     max_steps: int = _arg(120, "episode step limit")
     # -- network
     width: float = _arg(1.0, "SonoNet-16 channel multiplier")
+    coord_conv: bool = _arg(False, "two input channels with each pixel's row and column (CoordConv): the global average pooling hides where a structure lies")
     # -- DQN (Algorithm 1)
     iterations: int | None = _arg(None, "training steps (network updates); default 160k intra, 200k inter", type=int)
     train_frequency: int = _arg(10, "interaction steps per training step")
@@ -549,7 +550,7 @@ def collect_step(rollout: Rollout, act_rng: np.random.Generator, cfg: Config, ep
 
 def load_initial_network(q_net: SonoNet16, path: str | Path) -> None:
     """Copy the weights of the trained network at ``path`` into ``q_net`` (``--init-network``):
-    the same architecture (frames, actions, width, dueling, head norm, action code) or a
+    the same architecture (frames, actions, width, dueling, head norm, action code, coordinate planes) or a
     :class:`~sono_mj.exceptions.ConfigurationError` naming the file and the difference; an
     auxiliary head of the source (``train.supervised --aux-pose``) is left behind."""
     source, _ = load_trained_network(path)
@@ -727,7 +728,7 @@ def train(cfg: Config) -> dict[str, Any]:
     envs = make_vector_env(cfg, mode="train") if pool is None else pool
     num_actions = int(envs.single_action_space.n)
     q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm,
-                      action_code=cfg.action_code).to(device)
+                      action_code=cfg.action_code, coord_conv=cfg.coord_conv).to(device)
     if cfg.init_network:
         load_initial_network(q_net, cfg.init_network)
     if cfg.channels_last:

@@ -21,6 +21,15 @@ statistics, differ).
 to ``K`` numbers (:meth:`SonoNet16.forward_aux`), trained on privileged targets that only
 the simulator knows (the goal's pose in the probe frame, :mod:`train.aux`); the Q-values
 never read it, so the agent still acts on images alone.
+
+``coord_conv=True`` appends two constant input channels, each pixel's row and column
+scaled to [-1, 1] (CoordConv, Liu et al., NeurIPS 2018). The global average pooling at
+the end makes the published network nearly blind to *where* in the image a structure
+lies: an in-plane shift of the laminae changes the pooled features only through the
+zero padding at the borders, while the in-plane moves (``+y'`` / ``-y'``) are decided by
+exactly that offset. With the coordinates in the input, a feature can respond to
+"lamina, left of centre" and survive the pooling. It adds ``2 * 3 * 3 * c`` weights to
+the first convolution (c = its output channels).
 """
 
 from __future__ import annotations
@@ -60,6 +69,7 @@ class SonoNet16(nn.Module):
         head_norm: bool = True,
         action_code: bool = False,
         aux_outputs: int = 0,
+        coord_conv: bool = False,
     ) -> None:
         super().__init__()
         self.in_channels = int(in_channels)
@@ -69,8 +79,9 @@ class SonoNet16(nn.Module):
         self.head_norm = bool(head_norm)
         self.action_code = bool(action_code)
         self.aux_outputs = int(aux_outputs)
+        self.coord_conv = bool(coord_conv)
         feats: list[nn.Module] = []
-        c_in = self.in_channels
+        c_in = self.in_channels + (2 if self.coord_conv else 0)
         for spec in layers:
             if spec == "M":
                 feats.append(nn.MaxPool2d(kernel_size=2, stride=2))
@@ -121,6 +132,8 @@ class SonoNet16(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         if x.dtype == torch.uint8:
             x = x.float().div_(255.0)
+        if self.coord_conv:
+            x = torch.cat([x, _coordinate_planes(x)], dim=1)
         return self.features(x), code
 
     def _q_values(self, x: torch.Tensor, code: torch.Tensor | None) -> torch.Tensor:
@@ -148,7 +161,17 @@ class SonoNet16(nn.Module):
             cfg["action_code"] = True
         if self.aux_outputs:
             cfg["aux_outputs"] = self.aux_outputs
+        if self.coord_conv:
+            cfg["coord_conv"] = True
         return cfg
+
+
+def _coordinate_planes(x: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, H, W)``: row and column of every pixel, linearly from -1 to 1."""
+    b, _, h, w = x.shape
+    rows = torch.linspace(-1.0, 1.0, h, dtype=x.dtype, device=x.device)[:, None].expand(h, w)
+    cols = torch.linspace(-1.0, 1.0, w, dtype=x.dtype, device=x.device)[None, :].expand(h, w)
+    return torch.stack([rows, cols])[None].expand(b, 2, h, w)
 
 
 def count_parameters(model: nn.Module) -> int:

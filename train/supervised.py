@@ -257,6 +257,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
+    parser.add_argument("--coord-conv", action="store_true", help="two input channels with each pixel's row and column (train/sononet.py)")
     parser.add_argument("--turn-round-deg", type=float, default=0.0,
                         help="label +rz where the probe is turned more than this from the goal's heading and the expert turns (0: off)")
     parser.add_argument("--aux-pose", type=float, default=0.0, metavar="W",
@@ -290,7 +291,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
-    net = SonoNet16(4, NUM_ACTIONS, args.width, action_code=args.action_code,
+    net = SonoNet16(4, NUM_ACTIONS, args.width, action_code=args.action_code, coord_conv=args.coord_conv,
                     aux_outputs=POSE_TARGET_SIZE if args.aux_pose > 0 else 0)
     if args.init:
         blob = torch.load(args.init, map_location="cpu", weights_only=True)
