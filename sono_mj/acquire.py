@@ -1,7 +1,7 @@
 """The robot's acquisition sweep: a tracked recording of a ground-truth volume.
 
 ``python -m sono_mj.acquire VOLUME --out DIR [--robot iiwa|iiwa-kinematic|none]
-[--passes 3] [--pass-spacing-mm 30] [--speed-mm-s 10] [--rate-hz 20]
+[--continuous] [--passes 3] [--pass-spacing-mm 30] [--speed-mm-s 10] [--rate-hz 20]
 [--noise-mm 0] [--noise-deg 0] [--latency-ms 0] [--method sdw|plus]`` sweeps the probe
 along the spine (world +y) over ``VOLUME`` (any file ``load_volume`` reads, e.g. a cohort
 volume), in parallel passes across the lumbar region, records the image at every
@@ -17,16 +17,29 @@ plane, 50 N/m along the probe, 5 N pressing) for the iiwa scene, whatever the
 environment uses; the linear probe (an affine ``ImageToProbe``), 320 x 320 pixels
 (0.25 mm, finer than the voxels).
 
-The robot is driven only through the backend's public interface (``load``, ``reset``,
-``move``, ``close``): each frame's command is the next point of the pass on the skin,
-oriented along the skin normal; the recorded pose is the ``achieved`` pose the backend
-reports after the move (forward kinematics of the settled arm). So the sweep is
-stop-and-go at the frame spacing rather than a continuous 10 mm/s motion; the speed sets
-the frame spacing and the timestamps. Optional tracking errors are added to the
-recorded pose only (the image is sampled at the true pose): Gaussian position noise
-(``noise_mm`` standard deviation per axis), a random rotation (rotation vector with
-``noise_deg`` standard deviation per axis), and a latency (the pose recorded with frame
-``k`` is the true pose ``latency`` earlier, positions interpolated linearly).
+Two ways to drive the robot, both through the backend's public interface:
+
+* stop-and-go (default; any backend: ``load``, ``reset``, ``move``, ``close``): each
+  frame's command is the next point of the pass on the skin, oriented along the skin
+  normal; the recorded pose is the ``achieved`` pose the backend reports after the move
+  (forward kinematics of the settled arm). The speed sets the frame spacing and the
+  timestamps, the probe stops at every frame.
+* continuous (``continuous=True``, ``--continuous``; the iiwa backends'
+  ``move_along``): each pass is one path through via points ``VIA_MM`` apart on the pass,
+  run at ``speed_mm_s`` (ramps of ``RAMP_S`` at both ends), and one frame is sampled
+  every ``1 / rate_hz`` s of simulated time at the pose the arm has then (forward
+  kinematics of its joints): frames 0.5 mm apart while the probe moves at 10 mm/s, closer
+  on the ramps. The beam follows the skin normal smoothed over ``NORMAL_SMOOTHING_MM``
+  (central differences of the height over +-5 mm): the probe face does not follow the
+  voxel facets of the skin, and the arm is not shaken by them at speed (with the local
+  normal the analytic phantom's sweep lagged by up to 5 mm and lost contact; see
+  ``docs/reconstruction.md``).
+
+Optional tracking errors are added to the recorded pose only (the image is sampled at
+the true pose): Gaussian position noise (``noise_mm`` standard deviation per axis), a
+random rotation (rotation vector with ``noise_deg`` standard deviation per axis), and a
+latency (the pose recorded with frame ``k`` is the true pose ``latency`` earlier,
+positions interpolated linearly).
 """
 
 from __future__ import annotations
@@ -42,7 +55,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
-from sono_mj.exceptions import ConfigurationError, ImagingError
+from sono_mj.exceptions import ConfigurationError, ImagingError, ReachabilityError, SimulationError
 from sono_mj.imaging import ConvexProbe, LinearProbe, make_probe, sample_image
 from sono_mj.plus import read_device_set, read_sequence, write_sequence
 from sono_mj.pose import ProbePose
@@ -56,6 +69,12 @@ PAPER_IMPEDANCE = {"k_tangential": 2000.0, "k_normal": 50.0, "press_force": 5.0}
 #: Default bone rule of :func:`compare`: a voxel is bone echo from the truth's 99.5th percentile of non-zero gray
 #: values (the cohort's specular bone echo is its brightest ~0.5 %; tissue speckle reaches the 99th percentile).
 BONE_QUANTILE = 0.995
+#: Continuous sweeps: via points of a pass this far apart (mm; the iiwa's knots are 2 mm apart) ...
+VIA_MM = 2.0
+#: ... the beam along the skin normal from height differences over +- this distance (mm) ...
+NORMAL_SMOOTHING_MM = 5.0
+#: ... and the speed ramped up and down over this time (s) at the ends of a pass (1.25 mm at 10 mm/s).
+RAMP_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -70,6 +89,7 @@ class SweepPlan:
     noise_mm: float = 0.0
     noise_deg: float = 0.0
     latency_ms: float = 0.0
+    continuous: bool = False
 
     def __post_init__(self) -> None:
         if not (self.speed_mm_s > 0 and self.rate_hz > 0 and self.passes >= 1 and self.pass_spacing_mm >= 0 and self.margin_mm >= 0):
@@ -82,9 +102,20 @@ class SweepPlan:
         return self.speed_mm_s / self.rate_hz
 
 
-def skin_pose(surface: SurfaceMap, x: float, y: float) -> ProbePose:
-    """Probe on the skin at world (x, y): beam along the inward normal, array along world x."""
-    z_axis = -surface.normal(x, y)
+def skin_pose(surface: SurfaceMap, x: float, y: float, smooth_mm: float = 0.0) -> ProbePose:
+    """Probe on the skin at world (x, y): beam along the inward normal, array along world x.
+
+    ``smooth_mm > 0``: the normal of the height's central differences over ``+- smooth_mm``
+    (``n ~ (-dh/dx, -dh/dy, 1)``, the mean slope over ``2 smooth_mm``) instead of the
+    surface's own normal (differences over half its grid spacing)."""
+    if smooth_mm > 0:
+        a = smooth_mm * 1e-3
+        grad = [(float(surface.height(x + a, y)) - float(surface.height(x - a, y))) / (2 * a),
+                (float(surface.height(x, y + a)) - float(surface.height(x, y - a))) / (2 * a)]
+        normal = np.array([-grad[0], -grad[1], 1.0])
+        z_axis = -normal / np.linalg.norm(normal)
+    else:
+        z_axis = -surface.normal(x, y)
     y_axis = np.array([1.0, 0.0, 0.0]) - z_axis[0] * z_axis
     y_axis /= np.linalg.norm(y_axis)
     x_axis = np.cross(y_axis, z_axis)
@@ -154,9 +185,15 @@ def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: 
     pixels of its depth step) before it is recorded, so that the recording has an affine
     ``ImageToProbe`` and PLUS's clipping fan (``acq.probe`` is then the conversion).
 
-    Each pass starts with ``backend.reset`` at its first point; every further frame is a
-    ``backend.move`` to the next point. A move the robot refuses leaves the probe where it
-    was: that frame is recorded at the pose reached (``move_ok`` False, counted).
+    Each pass starts with ``backend.reset`` at its first point. Stop-and-go: every further
+    frame is a ``backend.move`` to the next point; a move the robot refuses leaves the
+    probe where it was: that frame is recorded at the pose reached (``move_ok`` False,
+    counted). Continuous (``plan.continuous``): the rest of the pass is one
+    ``backend.move_along`` at ``plan.speed_mm_s`` sampled at ``plan.rate_hz``; a frame per
+    sample at its achieved pose, time stamped with its simulated time; a pass the robot
+    cannot run raises (``ReachabilityError`` / ``SimulationError``, naming the pass).
+    ``info["distance_to_reference_mm"]``: the achieved probe face's distance from the
+    commanded skin point of the same instant (median, max).
     """
     probe = probe or LinearProbe(shape=(320, 320))
     converter = ScanConversion(probe) if isinstance(probe, ConvexProbe) else None
@@ -169,26 +206,48 @@ def acquire(volume: Volume, backend: Any, plan: SweepPlan = SweepPlan(), probe: 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=sum(len(ys) for _, ys in todo), desc="acquire", unit="frame", file=sys.stderr)
+        bar = tqdm(total=None if plan.continuous else sum(len(ys) for _, ys in todo), desc="acquire", unit="frame", file=sys.stderr)
+    if plan.continuous and not hasattr(backend, "move_along"):
+        raise ConfigurationError(f"a continuous sweep needs a backend with move_along (iiwa, iiwa-kinematic), got {getattr(backend, 'name', backend)!r}")
+    errors = []
+
+    def record(p: int, pose: ProbePose, time_s: float, ok_: bool, force: Any) -> None:
+        image = sample_image(volume, pose, probe)
+        images.append(converter.convert(image) if converter is not None else image)
+        poses.append(pose.matrix)
+        stamps.append(p * 1000.0 + time_s)
+        passes.append(p)
+        ok.append(ok_)
+        forces.append(float(force) if np.isscalar(force) else np.nan)
+        if bar is not None:
+            bar.update()
+
     for p, (x, ys) in enumerate(todo):
+        if plan.continuous:
+            start = backend.reset(skin_pose(surface, x, float(ys[0]), NORMAL_SMOOTHING_MM), rng)
+            if not start.ok:
+                raise ReachabilityError(f"{volume.name}: pass {p} cannot start at {np.round(start.achieved.position * 1e3, 1).tolist()} mm: {start.status}")
+            every = max(1, int(round(VIA_MM / plan.step_mm)))
+            vias = [skin_pose(surface, x, float(y), NORMAL_SMOOTHING_MM) for y in [*ys[every::every], *([ys[-1]] if (len(ys) - 1) % every else [])]]
+            try:
+                samples = backend.move_along(vias, plan.speed_mm_s * 1e-3, plan.rate_hz, ramp_time=RAMP_S)
+            except (ReachabilityError, SimulationError) as err:
+                raise type(err)(f"{volume.name}: pass {p} (x = {x * 1e3:.1f} mm): {err}") from None
+            for sample in samples:
+                record(p, sample.pose, sample.time_s, True, sample.contact_force)
+                errors.append(np.linalg.norm(sample.pose.position - sample.reference.position) * 1e3)
+            continue
         for k, y in enumerate(ys):
             command = skin_pose(surface, x, float(y))
             result = backend.reset(command, rng) if k == 0 else backend.move(command)
-            image = sample_image(volume, result.achieved, probe)
-            images.append(converter.convert(image) if converter is not None else image)
-            poses.append(result.achieved.matrix)
-            stamps.append(p * 1000.0 + k / plan.rate_hz)
-            passes.append(p)
-            ok.append(result.status == "ok")
-            force = result.info.get("contact_force")
-            forces.append(float(force) if np.isscalar(force) else np.nan)
-            if bar is not None:
-                bar.update()
+            record(p, result.achieved, k / plan.rate_hz, result.status == "ok", result.info.get("contact_force"))
     if bar is not None:
         bar.close()
     true_poses, timestamps, pass_index = np.array(poses), np.array(stamps), np.array(passes)
     tracked = _tracking_errors(true_poses, timestamps, pass_index, plan, rng)
     info = {"plan": asdict(plan), "robot": getattr(backend, "name", "?"), "moves_refused": int(len(ok) - sum(ok))}
+    if errors:
+        info["distance_to_reference_mm"] = {"median": float(np.median(errors)), "max": float(np.max(errors))}
     if np.isfinite(forces).any():
         info["contact_force_n"] = {"median": float(np.nanmedian(forces)), "min": float(np.nanmin(forces)), "max": float(np.nanmax(forces))}
     return Acquisition(np.array(images), true_poses, tracked, timestamps, pass_index, np.array(ok), converter or probe, info)
@@ -375,15 +434,18 @@ def recording_probe(kind: str = "linear", pixels: int = 320) -> LinearProbe | Co
     return make_probe(kind, shape=(int(pixels), int(pixels)))
 
 
-PLAN_FIELDS = ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms")
+PLAN_FIELDS = ("speed_mm_s", "rate_hz", "passes", "pass_spacing_mm", "margin_mm", "noise_mm", "noise_deg", "latency_ms", "continuous")
 
 
 def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--speed-mm-s``, ``--rate-hz``, ... : the :class:`SweepPlan` fields, with its defaults."""
+    """``--speed-mm-s``, ``--rate-hz``, ..., ``--continuous``: the :class:`SweepPlan` fields, with its defaults."""
     defaults = SweepPlan()
     for name in PLAN_FIELDS:
-        kind = int if name == "passes" else float
-        parser.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(defaults, name))
+        flag = "--" + name.replace("_", "-")
+        if name == "continuous":
+            parser.add_argument(flag, action="store_true", help="one continuous path per pass at the speed, a frame every 1 / rate s (iiwa robots)")
+        else:
+            parser.add_argument(flag, type=int if name == "passes" else float, default=getattr(defaults, name))
 
 
 def add_probe_arguments(parser: argparse.ArgumentParser) -> None:

@@ -17,6 +17,13 @@ Per commanded pose (one action)::
       -> settle until the probe face is still, then the achieved pose = forward
          kinematics of the site probe_face (and info: joints, contact force, errors)
 
+Continuous paths (:meth:`IiwaBackend.move_along`, the acquisition sweep): the probe runs
+through via points on the skin at a stated speed without stopping (IK knots 2 mm apart,
+the same references and motion checks as a move, timed by :func:`cruise_profile`), and
+is sampled at a stated rate: time, the achieved probe-face pose (forward kinematics,
+:meth:`IiwaBackend.face_pose`), the contact force, the joints. A path the arm cannot run
+raises (``ReachabilityError``, ``SimulationError``) with the probe back where it was.
+
 The backend never sees the goal: ``load`` reads the volume's geometry (name, grid,
 bounds) and the skin surface only. The arm configuration at a reset comes from the start
 pose alone (the one with the most joint-7 room both ways, :meth:`IiwaBackend.reset`);
@@ -77,14 +84,14 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
 
 import mujoco
 import numpy as np
 
 from sono_mj.backends.base import MoveResult
 from sono_mj.compression import TissueModel
-from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError
+from sono_mj.exceptions import ConfigurationError, PoseError, ReachabilityError, SimulationError, SonoMJError
 from sono_mj.pose import ProbePose, orientation_error, rotation_about
 from sono_mj.robot.control import (
     FastSurface, ImpedanceController, mat2quat, min_jerk, robot_contact_status, robot_contacts, rotvec,
@@ -140,6 +147,88 @@ class _Scene:
     reach: dict[str, Any]
 
 
+class PathSample(NamedTuple):
+    """One sample of a continuous path (:meth:`IiwaBackend.move_along`)."""
+
+    #: simulated time (s) since the path began
+    time_s: float
+    #: the achieved probe-face pose: forward kinematics of ``joints`` (:meth:`IiwaBackend.face_pose`)
+    pose: ProbePose
+    #: normal contact force (N) of the tip on the skin, mean over the steps since the previous sample
+    #: (the nominal press in the kinematic option)
+    contact_force: float
+    #: joint positions (rad, 7)
+    joints: np.ndarray
+    #: the commanded pose of that instant: the path's skin point and orientation
+    reference: ProbePose
+
+
+@dataclass
+class _Path:
+    """Knots of a path on the skin and the references between them (:meth:`IiwaBackend._follow_path`).
+
+    Knot ``i`` at the path parameter ``s[i]`` (``0 = s_0 < ... < s_K = 1``): joints ``q[i]``,
+    position ``positions[i]`` (its z is replaced by the skin height where used), probe
+    orientation ``quats[i]``, surface frame ``frames[i]`` (quaternions on one hemisphere),
+    the tip sphere's lift ``lifts[i]`` above the skin point. Segment ``i`` (knot ``i`` to
+    ``i + 1``): its turn ``turns[i] = log(R_i^T R_{i+1})`` and, at its end knot, the skin
+    normal ``normals[i]``, ``dq_n[i] = J^+(q_{i+1}) [n; 0]`` and the joint damping matrix
+    ``damp[i]`` (:meth:`IiwaBackend._damping_matrix`).
+    """
+
+    s: np.ndarray
+    q: np.ndarray
+    positions: np.ndarray
+    quats: np.ndarray
+    turns: np.ndarray
+    frames: np.ndarray
+    lifts: np.ndarray
+    normals: np.ndarray
+    dq_n: np.ndarray
+    damp: np.ndarray
+
+    def locate(self, s: float) -> tuple[int, float]:
+        """Segment ``i`` of the path parameter ``s`` and the fraction ``u`` in it."""
+        i = min(max(int(np.searchsorted(self.s, s, side="right")) - 1, 0), len(self.s) - 2)
+        return i, (s - self.s[i]) / (self.s[i + 1] - self.s[i])
+
+    def reference(self, s: float, surface: FastSurface, quat: np.ndarray) -> tuple[int, float, np.ndarray, np.ndarray]:
+        """Cartesian reference at ``s``: ``(i, u, p, frame_quat)``, ``quat`` filled with the
+        probe orientation ``R_i exp(u w_i)``; ``p`` on the straight line between the knots
+        with ``z = surface(x, y)``, the frame nlerped between the knots' frames."""
+        i, u = self.locate(s)
+        p = self.positions[i] + u * (self.positions[i + 1] - self.positions[i])
+        p[2] = surface.height(p[0], p[1])
+        fq = self.frames[i] + u * (self.frames[i + 1] - self.frames[i])
+        quat[:] = self.quats[i]
+        mujoco.mju_quatIntegrate(quat, self.turns[i], u)
+        return i, u, p, fq / np.sqrt(fq @ fq)
+
+
+def cruise_profile(t: float, length: float, speed: float, ramp: float) -> tuple[float, float, float]:
+    """Fraction ``s(t)`` of a path of ``length`` (m) run at ``speed`` (m/s) between two ramps of
+    ``ramp`` (s), with ``ds/dt`` and ``d2s/dt2``.
+
+    Speed ``v(t) = V sigma(t / T_r)`` on the ramp up, ``V`` after it, ``V sigma((T - t) / T_r)``
+    on the ramp down, ``sigma`` the minimum-jerk profile (:func:`min_jerk`, so speed and
+    acceleration have no jumps) and ``T = L / V + T_r`` (needs ``L >= V T_r``). Distance on
+    the ramp up ``x = V T_r Sigma(t / T_r)``, ``Sigma(u) = u^4 (5/2 - 3 u + u^2)`` (the integral
+    of ``sigma``; ``Sigma(1) = 1/2``), then ``x = V (t - T_r / 2)``, and ``L - x`` mirrored on
+    the ramp down. ``t`` is clipped to ``[0, T]``.
+    """
+    total = length / speed + ramp
+    t = min(max(t, 0.0), total)
+    if t < ramp or t > total - ramp:
+        down = t > total - ramp
+        u = (total - t) / ramp if down else t / ramp
+        sigma, dsigma, _ = min_jerk(u)
+        x = speed * ramp * u**4 * (2.5 + u * (-3.0 + u))
+        x, v, a = (length - x, speed * sigma, -speed / ramp * dsigma) if down else (x, speed * sigma, speed / ramp * dsigma)
+    else:
+        x, v, a = speed * (t - 0.5 * ramp), speed, 0.0
+    return x / length, v / length, a / length
+
+
 class IiwaBackend:
     """KUKA iiwa 7 with a C5-1B probe, mink IK and compliant MuJoCo contact.
 
@@ -162,6 +251,9 @@ class IiwaBackend:
         settle_speed: settling continues while the probe face moves faster than this (m/s)
             or turns faster than 10 x this (rad/s).
         knot_spacing: largest joint change (rad) between two IK knots of a move's path.
+        path_knot_spacing: largest distance (m) between two IK knots of a continuous path
+            (:meth:`move_along`; the joint path is linear between knots, its chord error
+            about ``spacing^2 / (8 R)`` for a radius ``R`` of the arm's motion, microns at 2 mm).
         speed_fraction: peak joint speed of a move as a fraction of the published speeds.
         reconfigure: when a command needs a joint past its stop, lift off, flip the wrist
             and come back down (:meth:`_reconfigure`); False: such a command is refused
@@ -197,6 +289,7 @@ class IiwaBackend:
         ref_every: int = 4,
         settle_speed: float = 1e-3,
         knot_spacing: float = 0.1,
+        path_knot_spacing: float = 2e-3,
         speed_fraction: float = 0.25,
         reconfigure: bool = True,
         air_speed_fraction: float = 0.5,
@@ -233,10 +326,14 @@ class IiwaBackend:
         self._recording: dict[str, list] | None = None
         self._violation: dict[str, Any] | None = None
         self._steps = 0
+        self._touch_sum = 0.0  # touch sensor summed over the physics steps (move_along's mean force per sample)
         self.chunk = int(chunk)
         self.ref_every = max(self.chunk, int(ref_every) // self.chunk * self.chunk)
         self.settle_speed = float(settle_speed)
         self.knot_spacing = float(knot_spacing)
+        if not (np.isfinite(path_knot_spacing) and path_knot_spacing > 0):
+            raise ConfigurationError(f"path_knot_spacing must be a positive distance (m), got {path_knot_spacing!r}")
+        self.path_knot_spacing = float(path_knot_spacing)
         self.speed_fraction = float(speed_fraction)
         self.reconfigure = bool(reconfigure)
         self.air_speed_fraction = float(air_speed_fraction)
@@ -548,8 +645,8 @@ class IiwaBackend:
         if not self.dynamics:
             self._write_joints(res.q, commanded)
         else:
-            knots = self._joint_knots(current, commanded, q_start, res.q)
-            unstable, lost = self._trajectory(current, commanded, knots)
+            knots, poses = self._joint_knots(current, commanded, q_start, res.q)
+            unstable, lost = self._trajectory(current, commanded, knots, poses)
             failure = self._settled_failure(unstable)
             if failure:
                 self._restore_valid()
@@ -792,6 +889,7 @@ class IiwaBackend:
             ):
                 self._violation = self._classify_violation()
                 break
+            self._touch_sum += sd[touch]
             if sd[touch] <= 0.0:
                 run += 1
                 longest = max(longest, run)
@@ -843,10 +941,14 @@ class IiwaBackend:
         """The physics steps recorded since :meth:`start_recording`, as arrays: ``time`` (s),
         ``qpos``, ``qvel`` (the state a step started from), ``qvel_next`` (the velocity it
         ended with) and ``qfrc_actuator`` (the joint torques the actuators produced during
-        it, gravity compensation included, after the joints' torque clamp)."""
+        it, gravity compensation included, after the joints' torque clamp), and
+        ``face_pose``: the probe-face pose (4 x 4, m) of each ``qpos``, the forward kinematics
+        of :meth:`face_pose` (the tracking pose of that step)."""
         if self._recording is None:
             raise ConfigurationError("IiwaBackend.recorded: call start_recording() first")
-        return {k: np.array(v) for k, v in self._recording.items()}
+        out = {k: np.array(v) for k, v in self._recording.items()}
+        out["face_pose"] = np.array([self.face_pose(q[self.ctrl.qadr]).matrix for q in out["qpos"]]).reshape(-1, 4, 4)
+        return out
 
     def stop_recording(self) -> None:
         self._recording = None
@@ -879,109 +981,335 @@ class IiwaBackend:
         c_r = -float(m.actuator_biasprm[c.cart[3], 2])
         return c_t * jac[:3].T @ jac[:3] + c_r * jac[3:].T @ jac[3:] + np.diag(m.dof_damping[c.vadr])
 
-    def _joint_knots(self, start: ProbePose, goal: ProbePose, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
-        """Joint path knots ``(K + 1, 7)`` from ``qa`` to ``qb``.
+    def _pose_between(self, start: ProbePose, goal: ProbePose, s: float) -> ProbePose:
+        """The pose at ``s`` in [0, 1] of the skin path ``start -> goal``: the position on the
+        straight line with ``z = surface(x, y)``, the orientation ``R_a exp(s w)`` with
+        ``w = log(R_a^T R_b)`` (the path of a move and of a path's knots)."""
+        p = start.position + s * (goal.position - start.position)
+        p[2] = self.fast.height(p[0], p[1])
+        return ProbePose(p, start.rotation @ _expmap(s * rotvec(start.rotation.T @ goal.rotation)))
+
+    def _joint_knots(self, start: ProbePose, goal: ProbePose, qa: np.ndarray, qb: np.ndarray) -> tuple[np.ndarray, list[ProbePose]]:
+        """Joint path knots ``(K + 1, 7)`` from ``qa`` to ``qb`` and their poses (K + 1).
 
         ``K = ceil(max |qb - qa| / knot_spacing)``: a move that reconfigures the arm (e.g.
         joint 7 at its limit, the other joints take over) gets intermediate IK solutions
-        on the Cartesian path, so the linear joint interpolation keeps the probe on it.
+        of the poses at ``s = k / K`` on the Cartesian path (:meth:`_pose_between`), so the
+        linear joint interpolation keeps the probe on it.
         """
         count = int(np.ceil(np.max(np.abs(qb - qa)) / self.knot_spacing))
         if count <= 1:
-            return np.stack([qa, qb])
-        knots = [qa]
-        w = rotvec(start.rotation.T @ goal.rotation)
+            return np.stack([qa, qb]), [start, goal]
+        knots, poses = [qa], [start]
         for k in range(1, count):
-            s = k / count
-            p = start.position + s * (goal.position - start.position)
-            p[2] = self.fast.height(p[0], p[1])
-            pose = ProbePose(p, start.rotation @ _expmap(s * w))
+            pose = self._pose_between(start, goal, k / count)
             knots.append(self.ik.solve(self._ik_target(pose), knots[-1], max_iters=self.ik_iterations).q)
+            poses.append(pose)
         knots.append(qb)
-        return np.stack(knots)
+        poses.append(goal)
+        return np.stack(knots), poses
 
-    def _trajectory(self, start: ProbePose, goal: ProbePose, knots: np.ndarray) -> tuple[bool, float]:
-        """Minimum-jerk joint and Cartesian references from ``start`` to ``goal``, then settle.
+    def _path(self, poses: list[ProbePose], knots: np.ndarray, s: np.ndarray) -> _Path:
+        """The references of the knots ``poses`` / ``knots`` at path parameters ``s`` (:class:`_Path`)."""
+        frames, normals, lifts = [], [], []
+        for pose in poses:
+            _, frame = self.fast.frame(float(pose.position[0]), float(pose.position[1]))
+            f = mat2quat(frame)
+            if frames and f @ frames[-1] < 0:
+                f = -f
+            frames.append(f)
+            normals.append(frame[:, 2])
+            lifts.append(self.tip_radius * (1.0 + float(pose.z_axis @ frame[:, 2])))
+        dq_n, damp = [], []
+        for i in range(1, len(poses)):
+            jac = self._site_jacobian(knots[i])
+            dq_n.append(np.linalg.pinv(jac) @ np.r_[normals[i], 0.0, 0.0, 0.0])  # J^+ [n; 0]
+            damp.append(self._damping_matrix(jac))
+        return _Path(
+            s=np.asarray(s, dtype=float), q=np.asarray(knots, dtype=float), positions=np.array([p.position for p in poses]),
+            quats=np.array([mat2quat(p.rotation) for p in poses]),
+            turns=np.array([rotvec(a.rotation.T @ b.rotation) for a, b in zip(poses, poses[1:])]),
+            frames=np.array(frames), lifts=np.array(lifts), normals=np.array(normals[1:]), dq_n=np.array(dq_n), damp=np.array(damp),
+        )
 
-        ``s(t)`` is the minimum-jerk profile over ``T`` (from the step size). References,
-        refreshed every ``ref_every`` steps:
+    def _trajectory(self, start: ProbePose, goal: ProbePose, knots: np.ndarray, poses: list[ProbePose] | None = None) -> tuple[bool, float]:
+        """A move: minimum-jerk timing of the path ``start -> goal`` through ``knots``
+        (their ``poses`` at ``s = k / K``, :meth:`_joint_knots`; default the two ends), then settle.
 
-        * joints: ``q_ref = q(s) + e_n J^+ n`` with ``q(s)`` piecewise linear through the
-          knots (:meth:`_joint_knots`), ``qdot_ref = s' q'(s) / T``, feedforward
-          ``M(q) s'' q'(s) / T^2 + D s' q'(s) / T`` (inertia and the damping of
-          :meth:`_damping_matrix`). The last term of ``q_ref`` lets the joint reference float
-          with the probe along the skin normal ``n`` (``e_n = <n, x - x_ref>``, ``x_ref``
-          the face centre on the path): the stiff joint servo holds the tangents and the
-          orientation, the normal is force controlled (hybrid position/force control), so
-          the contact force does not depend on the height field's 0.1 mm facets;
-        * Cartesian: the skin point ``p(s)`` on the straight line between the positions with
-          ``z = surface(x, y)``, the surface frame interpolated (nlerp) between the two ends,
-          the orientation ``R_a exp(s w)`` with ``w = log(R_a^T R_b)``.
+        ``s(t)`` is the minimum-jerk profile over ``T`` (from the step size; a reconfiguring
+        move goes slower: peak joint speed ``1.875 |dq| / T <= speed_fraction v_max``), the
+        references those of :meth:`_follow_path`.
         """
-        m, d, ctrl, ch = self.model, self.data, self.ctrl, self.chunk
-        dt = m.opt.timestep
+        dt = self.model.opt.timestep
         dist = float(np.linalg.norm(goal.position - start.position))
         angle = float(orientation_error(start, goal))
         frac = max(dist / 5e-3, angle / np.deg2rad(5.0), 1e-6)
         duration = max(self.min_move_time, self.move_time * np.sqrt(min(frac, 4.0)))
-        # a reconfiguring move goes slower: peak joint speed 1.875 |dq| / T <= speed_fraction v_max
         travel = np.max(np.abs(knots[-1] - knots[0]) / JOINT_SPEEDS)
         duration = max(duration, 1.875 * travel / self.speed_fraction)
         every = self.ref_every
         n_move = max(every, int(round(duration / dt / every)) * every)
+        duration = n_move * dt
+        poses = poses if poses is not None else [start, goal]
+        path = self._path(poses, knots, np.linspace(0.0, 1.0, len(knots)))
+
+        def profile(k: float) -> tuple[float, float, float]:
+            s, sd, sdd = min_jerk(k / n_move)
+            return s, sd / duration, sdd / duration**2
+
+        return self._follow_path(path, n_move, profile)
+
+    def _follow_path(
+        self,
+        path: _Path,
+        n_move: int,
+        profile: Callable[[float], tuple[float, float, float]],
+        sample_steps: Sequence[int] = (),
+        on_sample: Callable[[int], None] | None = None,
+    ) -> tuple[bool, float]:
+        """Follow ``path`` for ``n_move`` physics steps with the timing ``profile``, then settle.
+
+        ``profile(k) -> (s, ds/dt, d2s/dt2)`` at physics step ``k`` of the path (the
+        references of the ``ref_every`` steps from ``k`` are taken at their middle step).
+        References, refreshed every ``ref_every`` steps, with ``(i, u)`` the segment of ``s``
+        and the fraction in it (:meth:`_Path.reference`):
+
+        * joints: ``q_ref = q(s) + e_n J^+ n`` with ``q(s) = q_i + u (q_{i+1} - q_i)``
+          piecewise linear through the knots, ``qdot_ref = s' q'(s)``, feedforward
+          ``M(q) s'' q'(s) + D s' q'(s)`` (inertia and the damping of
+          :meth:`_damping_matrix`). The last term of ``q_ref`` lets the joint reference float
+          with the probe along the skin normal ``n`` (``e_n = <n, x - x_ref>`` less the tip
+          lift, ``x_ref`` the face centre on the path, clipped to ``[-FLOAT_DOWN,
+          FLOAT_UP]``): the stiff joint servo holds the tangents and the orientation, the
+          normal is force controlled (hybrid position/force control), so the contact force
+          does not depend on the height field's 0.1 mm facets; ``n``, ``J^+ n`` and ``D``
+          are those of the segment's end knot;
+        * Cartesian: the skin point ``p(s)`` on the straight line between the knots'
+          positions with ``z = surface(x, y)``, the surface frame interpolated (nlerp)
+          between the knots' frames, the orientation ``R_i exp(u w_i)``.
+
+        After ``n_move`` steps the references sit on the last knot; settling runs
+        ``settle_time``, then up to ``max_settle_time`` more while the probe face moves.
+        ``on_sample(k)`` is called after physics step ``k`` of the path for each ``k`` of
+        ``sample_steps`` (sorted; ``0``: before the first step). Returns (stopped, longest
+        contact loss in s) as :meth:`_run`.
+        """
+        m, d, ctrl, ch = self.model, self.data, self.ctrl, self.chunk
+        dt = m.opt.timestep
+        every = self.ref_every
         n_settle = int(round(self.settle_time / dt / every)) * every
         n_extra = int(round(self.max_settle_time / dt / every)) * every
-        duration = n_move * dt
-        w = rotvec(start.rotation.T @ goal.rotation)
-        qa_quat = mat2quat(start.rotation)
-        goal_quat = mat2quat(goal.rotation)
-        p0, frame0 = self.fast.frame(float(start.position[0]), float(start.position[1]))
-        p1, frame1 = self.fast.frame(float(goal.position[0]), float(goal.position[1]))
-        f0, f1 = mat2quat(frame0), mat2quat(frame1)
-        if f0 @ f1 < 0:
-            f1 = -f1
-        normal = frame1[:, 2]
-        lift0 = self.tip_radius * (1.0 + float(start.z_axis @ frame0[:, 2]))
-        lift1 = self.tip_radius * (1.0 + float(goal.z_axis @ normal))
-        qb = knots[-1]
-        segments = len(knots) - 1
-        jac = self._site_jacobian(qb)
-        dq_n = np.linalg.pinv(jac) @ np.r_[normal, 0.0, 0.0, 0.0]  # J^+ [n; 0]
-        slopes = segments * np.diff(knots, axis=0)  # dq/ds per segment
-        damp = self._damping_matrix(jac)
-        dp = goal.position - start.position
+        slopes = np.diff(path.q, axis=0) / np.diff(path.s)[:, None]  # dq/ds per segment
+        end_frame = path.frames[-1] / np.sqrt(path.frames[-1] @ path.frames[-1])
         quat = np.empty(4)
         site_pos = d.site_xpos[ctrl.site]
+        due = list(sample_steps)
+        done = 0  # physics steps of the path so far
         run = longest = 0
+
+        def advance(steps: int) -> None:
+            nonlocal done, run, longest
+            target = done + steps
+            while due and due[0] <= target:
+                run, longest = self._step_watching_contact(due[0] - done, run, longest)
+                if self._violation is not None:
+                    return
+                done = due.pop(0)
+                on_sample(done)
+            run, longest = self._step_watching_contact(target - done, run, longest)
+            done = target
+
         k = 0
         while k < n_move + n_settle + n_extra:
             if k < n_move:
-                s, sd, sdd = min_jerk((k + 0.5 * every) / n_move)
-                p = start.position + s * dp
-                p[2] = self.fast.height(p[0], p[1])
-                fq = f0 + s * (f1 - f0)
-                quat[:] = qa_quat
-                mujoco.mju_quatIntegrate(quat, w, s)
-                ctrl.set_reference_fast(p, fq / np.sqrt(fq @ fq), quat)
-                e_n = min(max(float(normal @ (site_pos - p)) - (lift0 + s * (lift1 - lift0)), -FLOAT_DOWN), FLOAT_UP)
-                i = min(int(s * segments), segments - 1)
+                s, s_dot, s_ddot = profile(k + 0.5 * every)
+                i, u, p, frame_quat = path.reference(s, self.fast, quat)
+                ctrl.set_reference_fast(p, frame_quat, quat)
+                lift = path.lifts[i] + u * (path.lifts[i + 1] - path.lifts[i])
+                e_n = min(max(float(path.normals[i] @ (site_pos - p)) - lift, -FLOAT_DOWN), FLOAT_UP)
                 slope = slopes[i]
-                q_path = knots[i] + (s * segments - i) / segments * slope
                 ctrl.set_joint_reference(
-                    q_path + e_n * dq_n, (sd / duration) * slope, (sdd / duration**2) * slope, (sd / duration) * (damp @ slope)
+                    path.q[i] + u * (path.q[i + 1] - path.q[i]) + e_n * path.dq_n[i],
+                    s_dot * slope, s_ddot * slope, s_dot * (path.damp[i] @ slope),
                 )
             else:
                 if k == n_move:
-                    ctrl.set_reference_fast(goal.position, f1 / np.sqrt(f1 @ f1), goal_quat)
+                    ctrl.set_reference_fast(path.positions[-1], end_frame, path.quats[-1])
                 elif k >= n_move + n_settle and self._probe_still():
                     break
-                e_n = min(max(float(normal @ (site_pos - goal.position)) - lift1, -FLOAT_DOWN), FLOAT_UP)
-                ctrl.set_joint_reference(qb + e_n * dq_n)
-            run, longest = self._step_watching_contact(every, run, longest)
+                e_n = min(max(float(path.normals[-1] @ (site_pos - path.positions[-1])) - path.lifts[-1], -FLOAT_DOWN), FLOAT_UP)
+                ctrl.set_joint_reference(path.q[-1] + e_n * path.dq_n[-1])
+            if due:
+                if k == 0 and due[0] == 0:
+                    on_sample(due.pop(0))
+                advance(every)
+            else:
+                run, longest = self._step_watching_contact(every, run, longest)
             if self._violation is not None:
                 break
             k += every
         return self._violation is not None or self._unstable(), longest * ch * dt
+
+    # ------------------------------------------------------------ continuous paths -----
+    def face_pose(self, q: np.ndarray) -> ProbePose:
+        """The probe-face pose (site ``probe_face``, world frame) at joints ``q`` (rad, 7):
+        MuJoCo's forward kinematics of the loaded scene (its base placement and the tool),
+        computed on a scratch copy, so the simulation is not touched. The tracking pose of
+        a recorded step: ``face_pose(recorded()["qpos"][k])``."""
+        self._require_loaded()
+        q = np.asarray(q, dtype=float)
+        if q.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q)):
+            raise PoseError(f"face_pose needs 7 finite joint positions (rad), got {q!r}")
+        d = self._check_data
+        d.qpos[self.ctrl.qadr] = q
+        mujoco.mj_kinematics(self.model, d)
+        u, _, vt = np.linalg.svd(d.site_xmat[self.ctrl.site].reshape(3, 3))
+        return ProbePose(d.site_xpos[self.ctrl.site].copy(), u @ vt)
+
+    def move_along(
+        self, poses: Sequence[ProbePose], speed_m_s: float, sample_rate_hz: float, ramp_time: float = 0.25
+    ) -> list[PathSample]:
+        """Sweep the probe from its current pose through ``poses`` (on the skin) without
+        stopping, at ``speed_m_s``, and sample it every ``1 / sample_rate_hz`` s.
+
+        Path: the current (achieved) probe pose, then ``poses`` in order. Each segment is cut
+        into knots at most ``path_knot_spacing`` (m) and 2 deg apart on the segment's skin
+        path (:meth:`_pose_between`, a move's rule; more knots where the joints change by more
+        than ``knot_spacing``, :meth:`_joint_knots`), the IK chained from knot to knot (so
+        the arm keeps its configuration; there is no reconfiguration on a path) and checked
+        as a move's target is (reach, IK, joint limits, arm collisions). Timing: the arc
+        length of the knots' skin points runs at the constant ``speed_m_s`` between two
+        ramps of ``ramp_time`` (:func:`cruise_profile`: no jump in speed or acceleration),
+        ``T = L / V + T_r``. The physics follows it as a move does (:meth:`_follow_path`:
+        joint servo on the knots' joint path with the probe floating along the normal,
+        Cartesian impedance pressing ``press_force``), every motion check after every
+        physics step, then it settles at the last pose.
+
+        Samples: at the physics steps nearest ``k / sample_rate_hz`` for ``k = 0, 1, ...``
+        up to ``T`` (``k = 0``: the state at the start), :class:`PathSample` with the
+        simulated time since the start, the achieved probe-face pose (forward kinematics
+        of the joints, :meth:`face_pose`), the contact force (the touch sensor's mean over
+        the physics steps since the previous sample, as a force sensor read at the sample
+        rate: the single-step value flickers by several N where the tip slides with
+        friction over the height field's facets), the joints and the commanded skin pose of that instant. Kinematic
+        option (``dynamics=False``): at each sample the joints are set on the knots' joint
+        path (no physics; force the nominal press).
+
+        Raises:
+            ConfigurationError: no pose set yet (call ``reset``); a speed, rate or ramp that is
+                not a positive finite number, or a rate above the physics rate.
+            PoseError: an entry of ``poses`` is not a ProbePose, or repeats the previous
+                position with another orientation (no path length to run at a speed).
+            ReachabilityError: a knot the arm cannot take (its status, via point and
+                position), or a motion check that fails on the way (collision, torque, joint
+                speed: the time); the probe is back at its pose before the call.
+            SimulationError: the simulation went unstable on the way (restored likewise).
+        """
+        self._require_loaded()
+        if self._valid is None:
+            raise ConfigurationError("IiwaBackend.move_along: call reset(start) first (the path starts at the current pose)")
+        dt = self.model.opt.timestep
+        for name, value in (("speed_m_s", speed_m_s), ("sample_rate_hz", sample_rate_hz), ("ramp_time", ramp_time)):
+            if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
+                raise ConfigurationError(f"IiwaBackend.move_along: {name} must be a positive finite number, got {value!r}")
+        if sample_rate_hz > 1.0 / dt:
+            raise ConfigurationError(f"IiwaBackend.move_along: sample_rate_hz={sample_rate_hz} is above the physics rate {1.0 / dt:g} Hz")
+        vias = [self._check_pose(p) for p in poses]
+        if not vias:
+            raise PoseError("IiwaBackend.move_along: poses is empty")
+        self._violation, self._steps = None, 0
+        knots, knot_poses = self._path_knots(vias)
+        skin = np.array([[p.position[0], p.position[1], self.fast.height(p.position[0], p.position[1])] for p in knot_poses])
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(skin, axis=0), axis=1))]
+        length = float(arc[-1])
+        path = self._path(knot_poses, knots, arc / length)
+        ramp = min(float(ramp_time), length / float(speed_m_s))
+        duration = length / float(speed_m_s) + ramp
+        every = self.ref_every
+        n_move = max(every, int(np.ceil(duration / dt / every - 1e-9)) * every)
+        period = 1.0 / float(sample_rate_hz)
+        steps = sorted({int(round(k * period / dt)) for k in range(int(np.floor(duration / period + 1e-9)) + 1)})
+
+        def profile(k: float) -> tuple[float, float, float]:
+            return cruise_profile(k * dt, length, float(speed_m_s), ramp)
+
+        samples: list[PathSample] = []
+        rotation = np.empty(9)
+
+        last = {"k": 0, "sum": self._touch_sum}
+
+        def record(k: int) -> None:
+            s = profile(k)[0]
+            quat = np.empty(4)
+            _, _, p, _ = path.reference(s, self.fast, quat)
+            mujoco.mju_quat2Mat(rotation, quat)
+            q = self.ctrl.q
+            if not self.dynamics:
+                force = self.press_force
+            elif k == 0:
+                force = self.ctrl.contact_force()
+            else:  # mean over the physics steps since the previous sample
+                force = (self._touch_sum - last["sum"]) / (k - last["k"])
+            last["k"], last["sum"] = k, self._touch_sum
+            samples.append(PathSample(k * dt, self.face_pose(q), float(force), q, ProbePose(p, rotation.reshape(3, 3).copy())))
+
+        if not self.dynamics:
+            for k in steps:
+                i, u = path.locate(profile(k)[0])
+                self._write_joints(path.q[i] + u * (path.q[i + 1] - path.q[i]), vias[-1])
+                record(k)
+            self._write_joints(path.q[-1], vias[-1])
+        else:
+            t0 = float(self.data.time)
+            unstable, _ = self._follow_path(path, n_move, profile, steps, record)
+            failure = self._settled_failure(unstable)
+            if failure:
+                raise self._path_failure(failure, t0)
+        self._commanded = vias[-1]
+        self._save_valid()
+        return samples
+
+    def _path_knots(self, vias: list[ProbePose]) -> tuple[np.ndarray, list[ProbePose]]:
+        """Knots (joints, poses) of :meth:`move_along`'s path from the current pose through ``vias``."""
+        q = self.ctrl.q
+        knots, poses = [q], [self.ctrl.site_pose()]
+        for v, via in enumerate(vias):
+            a = poses[-1]
+            dist = float(np.linalg.norm(via.position[:2] - a.position[:2]))
+            angle = float(orientation_error(a, via))
+            if dist < 1e-6:
+                if angle < 1e-6:
+                    continue
+                raise PoseError(f"IiwaBackend.move_along: via point {v} at {np.round(via.position * 1e3, 3).tolist()} mm turns "
+                                f"the probe {np.rad2deg(angle):.3f} deg in place; a path at speed needs distinct positions")
+            count = max(1, int(np.ceil(dist / self.path_knot_spacing)), int(np.ceil(angle / np.deg2rad(2.0))))
+            for k in range(1, count + 1):
+                pose = via if k == count else self._pose_between(a, via, k / count)
+                res = self.ik.solve(self._ik_target(pose), knots[-1], max_iters=self.ik_iterations)
+                status = self._failure_status(pose, res)
+                if status != "ok":
+                    self._restore_valid()
+                    raise ReachabilityError(
+                        f"IiwaBackend.move_along: the path cannot pass {np.round(pose.position * 1e3, 2).tolist()} mm "
+                        f"(on the way to via point {v} of {len(vias)}): {status}"
+                        + (f", IK position error {res.position_error * 1e3:.2f} mm" if not res.converged else "")
+                    )
+                more, more_poses = self._joint_knots(poses[-1], pose, knots[-1], res.q)
+                knots.extend(more[1:])
+                poses.extend(more_poses[1:])
+        if len(poses) < 2:
+            raise PoseError("IiwaBackend.move_along: every via point repeats the current pose; the path has no length")
+        return np.stack(knots), poses
+
+    def _path_failure(self, status: str, t0: float) -> SonoMJError:
+        """The exception of a path stopped by ``status`` (the probe restored to its pose before
+        the path, which began at simulated time ``t0``)."""
+        failure = self._violation or {}
+        self._restore_valid()
+        detail = failure.get("detail", "non-finite state" if status == "unstable" else "at the settled end of the path")
+        when = f" {failure['time_s'] - t0:.3f} s into the path" if "time_s" in failure else ""
+        cls = SimulationError if status == "unstable" else ReachabilityError
+        return cls(f"IiwaBackend.move_along: the sweep stopped{when}: {status} ({detail}); the probe is back at its start pose")
 
     def _result(self, commanded: ProbePose, status: str, res: IKResult, lost: float) -> MoveResult:
         mujoco.mj_forward(self.model, self.data)  # site pose, contacts and sensors of the final qpos
