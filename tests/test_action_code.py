@@ -68,6 +68,45 @@ def test_network_reads_the_code_row_and_only_it_apart_from_the_image() -> None:
     assert "action_code" not in SonoNet16(4, 10, 0.25).config()
 
 
+def test_code_dropout_clears_the_code_rows_of_whole_states_only() -> None:
+    """Past-action dropout: a dropped state loses the code row of every frame (the env's
+    "no move yet"), the images and the other states stay as they were."""
+    from train.augment import drop_action_codes
+
+    x = torch.randint(1, 256, (2000, 4, 9, 12), dtype=torch.uint8)
+    before = x.clone()
+    out = drop_action_codes(x, np.random.default_rng(3), 0.3)
+    torch.testing.assert_close(x, before)  # a new tensor
+    torch.testing.assert_close(out[:, :, 1:], x[:, :, 1:])
+    dropped = (out[:, :, 0] == 0).flatten(1).all(dim=1)
+    kept = (out[:, :, 0] == x[:, :, 0]).flatten(1).all(dim=1)
+    assert bool((dropped ^ kept).all())  # each state whole: all 4 code rows cleared, or none
+    assert 530 <= int(dropped.sum()) <= 670  # 2000 x 0.3 = 600 (binomial sd 20)
+    torch.testing.assert_close(drop_action_codes(x, np.random.default_rng(3), 0.0), x)
+    with pytest.raises(ValueError, match="1.5"):
+        drop_action_codes(x, np.random.default_rng(3), 1.5)
+
+
+def test_classifier_with_every_code_dropped_never_trains_the_code_embedding() -> None:
+    """``train.supervised --code-dropout``: the dropout reaches the training batches (with
+    all codes dropped the code embedding gets no gradient; without, it learns)."""
+    from train.supervised import train_classifier
+
+    rng = np.random.default_rng(0)
+    obs = rng.integers(1, 256, (64, 4, 33, 32), dtype=np.uint8)
+    obs[:, :, 0] = 0
+    obs[np.arange(64), :, 0, rng.integers(0, 10, 64)] = 255
+    data = {"obs": obs, "expert": rng.integers(0, 10, 64)}
+    embedding = {}
+    for p in (0.0, 1.0):
+        torch.manual_seed(0)
+        net = SonoNet16(4, 10, 0.25, action_code=True)
+        start = net.code_embedding.weight.detach().clone()
+        train_classifier(net, data, epochs=1, lr=1e-2, batch_size=16, seed=0, progress=False, code_rows=1, code_dropout=p)
+        embedding[p] = (net.code_embedding.weight.detach() - start).abs().max().item()
+    assert embedding[1.0] == 0.0 and embedding[0.0] > 1e-4
+
+
 def test_augmentation_leaves_the_code_row_alone() -> None:
     rng = np.random.default_rng(0)
     x = torch.randint(1, 256, (3, 4, 33, 32), dtype=torch.uint8)

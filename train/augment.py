@@ -61,3 +61,21 @@ class Augmentation:
                 shifted[i, :, yd, xd] = x[i, :, ys, xs]
             x = shifted
         return x.mul_(255.0).round_().clamp_(0, 255).to(torch.uint8)
+
+
+def drop_action_codes(states: torch.Tensor, rng: np.random.Generator, probability: float) -> torch.Tensor:
+    """Past-action dropout against copycat policies: each state of ``(B, k, H, W)`` loses,
+    with ``probability``, the code row of all its frames (row 0 set to zero, the env's
+    "no move yet"), so the network must also act from the images alone.
+
+    With the action code the previous move predicts the expert's next one (the expert
+    turns for many steps in a row), and an imitator that leans on it keeps turning past
+    the goal's heading in closed loop (docs/training.md); ChauffeurNet (Bansal et al.,
+    RSS 2019) drops the past motion for the same reason. Returns a new tensor.
+    """
+    if not 0.0 <= probability <= 1.0:
+        raise ValueError(f"code dropout probability must lie in [0, 1], got {probability}")
+    out = states.clone()
+    drop = torch.from_numpy(rng.random(len(states)) < probability)
+    out[drop, :, 0, :] = 0
+    return out

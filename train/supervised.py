@@ -172,14 +172,15 @@ def action_metrics(pred: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, A
 
 def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: int, lr: float, batch_size: int,
                      seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0,
-                     labels: np.ndarray | None = None, aux_weight: float = 0.0) -> list[float]:
+                     labels: np.ndarray | None = None, aux_weight: float = 0.0, code_dropout: float = 0.0) -> list[float]:
     """Cross-entropy on ``labels`` (default: the expert's actions; ``augment``:
-    :class:`train.augment.Augmentation` on every batch), plus ``aux_weight`` times the
-    auxiliary pose loss (:mod:`train.aux`; the network needs ``aux_outputs``); returns the
-    mean loss of each epoch."""
+    :class:`train.augment.Augmentation` on every batch; ``code_dropout``: the action codes
+    of that fraction of the states dropped, :func:`train.augment.drop_action_codes`), plus
+    ``aux_weight`` times the auxiliary pose loss (:mod:`train.aux`; the network needs
+    ``aux_outputs``); returns the mean loss of each epoch."""
     from tqdm.auto import tqdm
 
-    from train.augment import Augmentation
+    from train.augment import Augmentation, drop_action_codes
 
     augmentation = Augmentation(code_rows=code_rows) if augment else None
     rng = np.random.default_rng(np.random.SeedSequence([5, seed]))
@@ -200,6 +201,8 @@ def train_classifier(net: torch.nn.Module, data: dict[str, np.ndarray], epochs: 
             states = torch.from_numpy(data["obs"][idx])
             if augmentation is not None:
                 states = augmentation(states, rng)
+            if code_dropout > 0:
+                states = drop_action_codes(states, rng, code_dropout)
             states = states.contiguous(memory_format=torch.channels_last)
             if aux_targets is None:
                 loss = F.cross_entropy(net(states), labels[idx])
@@ -257,6 +260,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
+    parser.add_argument("--code-dropout", type=float, default=0.0, metavar="P",
+                        help="drop the action codes of this fraction of the training states (train.augment.drop_action_codes)")
     parser.add_argument("--coord-conv", action="store_true", help="two input channels with each pixel's row and column (train/sononet.py)")
     parser.add_argument("--turn-round-deg", type=float, default=0.0,
                         help="label +rz where the probe is turned more than this from the goal's heading and the expert turns (0: off)")
@@ -275,6 +280,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", default="runs/supervised")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    if args.code_dropout and not args.action_code:
+        parser.error("--code-dropout drops action codes: it needs --action-code")
     progress = not args.no_progress
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -306,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
                                   args.seed + round_, progress, args.augment, int(args.action_code),
-                                  turn_round_labels(data, args.turn_round_deg), args.aux_pose)
+                                  turn_round_labels(data, args.turn_round_deg), args.aux_pose, args.code_dropout)
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
             "train_seen": action_metrics(predict(net, data["obs"][-args.test_states:]), {k: v[-args.test_states:] for k, v in data.items()}),
