@@ -92,10 +92,8 @@ def classify_policy(policy: Any, setting: str = "intra", seed: int = 0, voxel_mm
     """Run the protocol's cases for ``policy`` and classify each episode's end."""
     from tqdm.auto import tqdm
 
-    from sono_mj.task import ACTION_NAMES
-    from train.supervised import heading_deg
+    from train.supervised import TURNS, heading_deg
 
-    turns = {ACTION_NAMES.index("+rz"), ACTION_NAMES.index("-rz")}
     env = make_env(setting=setting, volumes=volumes, voxel_mm=voxel_mm, max_steps=max_steps, **policy.env_kwargs)
     num_volumes = env.unwrapped.num_volumes
     if max_volumes is not None:
@@ -107,7 +105,7 @@ def classify_policy(policy: Any, setting: str = "intra", seed: int = 0, voxel_mm
         def record(env_: Any, obs: Any, info: dict[str, Any], action: int | None) -> None:
             trace["headings"].append(heading_deg(np.asarray(info["probe_pose"]), np.asarray(info["goal_pose"])))
             if action is not None:
-                trace["turns"].append(int(action) if int(action) in turns else None)
+                trace["turns"].append(int(action) if int(action) in TURNS else None)
             trace["last"] = info
 
         metrics = run_episode(env, policy, case, on_step=record)

@@ -108,14 +108,7 @@ def skin_pose(surface: SurfaceMap, x: float, y: float, smooth_mm: float = 0.0) -
     ``smooth_mm > 0``: the normal of the height's central differences over ``+- smooth_mm``
     (``n ~ (-dh/dx, -dh/dy, 1)``, the mean slope over ``2 smooth_mm``) instead of the
     surface's own normal (differences over half its grid spacing)."""
-    if smooth_mm > 0:
-        a = smooth_mm * 1e-3
-        grad = [(float(surface.height(x + a, y)) - float(surface.height(x - a, y))) / (2 * a),
-                (float(surface.height(x, y + a)) - float(surface.height(x, y - a))) / (2 * a)]
-        normal = np.array([-grad[0], -grad[1], 1.0])
-        z_axis = -normal / np.linalg.norm(normal)
-    else:
-        z_axis = -surface.normal(x, y)
+    z_axis = -surface.normal(x, y, smooth_mm * 1e-3 if smooth_mm > 0 else None)
     y_axis = np.array([1.0, 0.0, 0.0]) - z_axis[0] * z_axis
     y_axis /= np.linalg.norm(y_axis)
     x_axis = np.cross(y_axis, z_axis)

@@ -89,16 +89,18 @@ class SurfaceMap:
 
     __call__ = height
 
-    def gradient(self, x: float, y: float) -> np.ndarray:
-        """(dz/dx, dz/dy) at (x, y), central differences of the interpolated surface."""
-        hx, hy = 0.5 * self.dx, 0.5 * self.dy
+    def gradient(self, x: float, y: float, half_width: float | None = None) -> np.ndarray:
+        """(dz/dx, dz/dy) at (x, y), central differences of the interpolated surface over
+        ``+- half_width`` (m; default half the grid spacing: the local slope; wider: the mean
+        slope over ``2 half_width``)."""
+        hx, hy = (0.5 * self.dx, 0.5 * self.dy) if half_width is None else (half_width, half_width)
         gx = (self.height(x + hx, y) - self.height(x - hx, y)) / (2 * hx)
         gy = (self.height(x, y + hy) - self.height(x, y - hy)) / (2 * hy)
         return np.array([gx, gy])
 
-    def normal(self, x: float, y: float) -> np.ndarray:
-        """Unit outward (upward) skin normal at (x, y)."""
-        gx, gy = self.gradient(x, y)
+    def normal(self, x: float, y: float, half_width: float | None = None) -> np.ndarray:
+        """Unit outward (upward) skin normal at (x, y), from :meth:`gradient` over ``half_width``."""
+        gx, gy = self.gradient(x, y, half_width)
         n = np.array([-gx, -gy, 1.0])
         return n / np.linalg.norm(n)
 
