@@ -29,7 +29,9 @@ lies: an in-plane shift of the laminae changes the pooled features only through 
 zero padding at the borders, while the in-plane moves (``+y'`` / ``-y'``) are decided by
 exactly that offset. With the coordinates in the input, a feature can respond to
 "lamina, left of centre" and survive the pooling. It adds ``2 * 3 * 3 * c`` weights to
-the first convolution (c = its output channels).
+the first convolution (c = its output channels). Measured on the supervised bound at
+64 x 64: no gain (the 4 x 4 last map's receptive fields already cover the whole image,
+padding included; docs/training.md).
 """
 
 from __future__ import annotations
