@@ -67,3 +67,26 @@ def test_turned_round_turns_are_labelled_plus_rz_and_nothing_else_changes() -> N
     np.testing.assert_array_equal(turn_round_labels(data, 150.0), [8, 8, 9, 2, 8, 1])
     np.testing.assert_array_equal(turn_round_labels(data, 0.0), data["expert"])  # off
     np.testing.assert_array_equal(data["expert"], [9, 8, 9, 2, 9, 1])  # the expert's own labels are kept
+
+
+def test_a_longer_memory_reaches_the_network_and_the_evaluation(tmp_path) -> None:
+    """``--frame-stack 8``: the states hold 8 frames, the saved network reads 8 and the
+    protocol's environment hands it 8 (a 4-frame one would fail at its first layer)."""
+    from eval.evaluate import evaluate
+    from eval.policy import load_checkpoint_policy
+
+    env8 = gym.make("SonoMJ/ProbeNav-v0", volumes=phantom_volumes(1, voxel_mm=2.0), image_shape=(32, 32), max_steps=10,
+                    frame_stack=8, action_code=True)
+    data = collect_states(env8, 12, None, 0.5, seed=0, progress=False)
+    assert data["obs"].shape == (12, 8, 33, 32)
+    # the oldest frames of a fresh episode repeat its first image; later ones are the moves made
+    assert np.array_equal(data["obs"][0, 0], data["obs"][0, 7])
+    assert not np.array_equal(data["obs"][8, 0], data["obs"][8, 7])
+    net = SonoNet16(8, 10, 0.25, action_code=True)
+    torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": [32, 32], "frame_stack": 8},
+               tmp_path / "q_network.pt")
+    policy = load_checkpoint_policy(tmp_path)
+    assert policy.env_kwargs["frame_stack"] == 8 and policy.network.in_channels == 8
+    result = evaluate([(policy, "checkpoint", "fs8")], volumes=phantom_volumes(1, voxel_mm=2.0), voxel_mm=2.0,
+                      cases_per_volume=1, max_steps=5, progress=False)
+    assert result.rows[0].summary["cases"] == 1

@@ -230,13 +230,13 @@ def greedy_behaviour(net: torch.nn.Module, epsilon: float, seed: int) -> Behavio
 
 
 def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float, image_shape: tuple[int, int],
-                max_volumes: int | None, progress: bool, action_code: bool = False) -> dict[str, Any]:
+                max_volumes: int | None, progress: bool, action_code: bool = False, frame_stack: int = 4) -> dict[str, Any]:
     """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol."""
     from eval.evaluate import evaluate
     from eval.policy import QNetworkPolicy
     from train.dqn import row_figures
 
-    env_kwargs: dict[str, Any] = {"image_shape": tuple(image_shape)}
+    env_kwargs: dict[str, Any] = {"image_shape": tuple(image_shape), "frame_stack": int(frame_stack)}
     if action_code:
         env_kwargs["action_code"] = True
     policy = QNetworkPolicy(net, label="supervised", env_kwargs=env_kwargs, threads=None)
@@ -260,6 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
+    parser.add_argument("--frame-stack", type=int, default=4, help="frames stacked in a state (the paper: 4; more is a longer memory)")
     parser.add_argument("--code-dropout", type=float, default=0.0, metavar="P",
                         help="drop the action codes of this fraction of the training states (train.augment.drop_action_codes)")
     parser.add_argument("--coord-conv", action="store_true", help="two input channels with each pixel's row and column (train/sononet.py)")
@@ -290,7 +291,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     shape = tuple(args.image_shape)
     make = lambda split, **extra: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
-                                           image_shape=shape, mode="train", **({"action_code": True} if args.action_code else {}), **extra)
+                                           image_shape=shape, frame_stack=args.frame_stack, mode="train",
+                                           **({"action_code": True} if args.action_code else {}), **extra)
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
     train_env, test_env = make("train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make("test")
@@ -298,7 +300,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
-    net = SonoNet16(4, NUM_ACTIONS, args.width, action_code=args.action_code, coord_conv=args.coord_conv,
+    net = SonoNet16(args.frame_stack, NUM_ACTIONS, args.width, action_code=args.action_code, coord_conv=args.coord_conv,
                     aux_outputs=POSE_TARGET_SIZE if args.aux_pose > 0 else 0)
     if args.init:
         blob = torch.load(args.init, map_location="cpu", weights_only=True)
@@ -328,9 +330,11 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"test {entry['test']['near_optimal']:.3f}; "
               f"opposite test {entry['test']['opposite']:.3f}", file=sys.stderr)
         (out / "supervised.json").write_text(json.dumps(report, indent=2))
-    torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": list(shape), "frame_stack": 4},
+    torch.save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": list(shape),
+                "frame_stack": args.frame_stack},
                out / "q_network.pt")
-    report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress, args.action_code)
+    report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress, args.action_code,
+                                         args.frame_stack)
                              for split in ("test", "train")]
     report["seconds"] = time.perf_counter() - t0
     (out / "supervised.json").write_text(json.dumps(report, indent=2))
