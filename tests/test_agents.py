@@ -15,14 +15,19 @@ AGENTS = sorted(p for p in (Path(__file__).resolve().parents[1] / "agents").iter
 
 
 def test_agents_are_committed() -> None:
-    assert {p.name for p in AGENTS} >= {"quick-intra-iiwa-noconf-s0", "dagger-aug-intra-s0"}
+    assert {p.name for p in AGENTS} >= {"quick-intra-iiwa-noconf-s0", "dagger-aug-intra-s0", "memory-dagger-intra-s0"}
 
 
 @pytest.mark.parametrize("agent", AGENTS, ids=lambda p: p.name)
 def test_agent_loads_with_its_training_image_size(agent: Path) -> None:
     policy = load_checkpoint_policy(agent, threads=None)
     assert tuple(policy.env_kwargs["image_shape"]) == (64, 64)
-    obs = np.random.default_rng(0).integers(0, 255, (4, 64, 64), dtype=np.uint8)
+    # the observation the protocol's environment gives it: its frame stack, and a code row
+    # above each image where the network reads the moves (sono_mj.env.coded_frame)
+    frames = int(policy.env_kwargs.get("frame_stack", 4))
+    rows = 64 + int(bool(policy.env_kwargs.get("action_code", False)))
+    assert frames == policy.network.in_channels
+    obs = np.random.default_rng(0).integers(0, 255, (frames, rows, 64), dtype=np.uint8)
     action = policy.act(obs, None)
     blob = torch.load(agent / "q_network.pt", map_location="cpu", weights_only=True)
     from train.sononet import SonoNet16
