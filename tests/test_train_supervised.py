@@ -11,7 +11,7 @@ import torch
 import sono_mj  # noqa: F401
 from sono_mj.phantom import phantom_volumes
 from train.sononet import SonoNet16
-from train.supervised import action_metrics, collect_states, predict, train_classifier
+from train.supervised import StateSet, action_metrics, collect_states, predict, train_classifier
 
 
 def test_action_metrics_match_hand_counts() -> None:
@@ -90,3 +90,17 @@ def test_a_longer_memory_reaches_the_network_and_the_evaluation(tmp_path) -> Non
     result = evaluate([(policy, "checkpoint", "fs8")], volumes=phantom_volumes(1, voxel_mm=2.0), voxel_mm=2.0,
                       cases_per_volume=1, max_steps=5, progress=False)
     assert result.rows[0].summary["cases"] == 1
+
+
+def test_dagger_states_grow_in_place_as_a_concatenation_would(env: gym.Env) -> None:
+    first = collect_states(env, 20, None, 0.5, seed=3, progress=False)
+    extra = collect_states(env, 15, None, 0.5, seed=4, progress=False)
+    states = StateSet(first, capacity=40)
+    before = states.arrays["obs"]
+    states.append(extra)
+    data = states.view()
+    for key in first:
+        np.testing.assert_array_equal(data[key], np.concatenate([first[key], extra[key]]))
+    assert states.arrays["obs"] is before and np.shares_memory(data["obs"], before)  # no copy
+    with pytest.raises(ValueError, match="exceed the capacity 40"):
+        states.append(extra)

@@ -123,8 +123,29 @@ def turn_round_labels(data: dict[str, np.ndarray], threshold_deg: float) -> np.n
     return labels
 
 
-def concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {k: np.concatenate([a[k], b[k]]) for k in a}
+class StateSet:
+    """The training states of all DAgger rounds in arrays allocated once for ``capacity``
+    states: a 16-frame state of 65 x 64 bytes is 66 kB, so 60k states take 4 GB, and
+    growing them by concatenation would hold the old and the new copy at once."""
+
+    def __init__(self, first: dict[str, np.ndarray], capacity: int) -> None:
+        if capacity < len(first["expert"]):
+            raise ValueError(f"capacity {capacity} < the {len(first['expert'])} states given")
+        self.arrays = {k: np.empty((capacity,) + v.shape[1:], dtype=v.dtype) for k, v in first.items()}
+        self.size = 0
+        self.append(first)
+
+    def append(self, extra: dict[str, np.ndarray]) -> None:
+        n = len(extra["expert"])
+        if self.size + n > len(self.arrays["expert"]):
+            raise ValueError(f"{self.size} + {n} states exceed the capacity {len(self.arrays['expert'])}")
+        for k, v in extra.items():
+            self.arrays[k][self.size:self.size + n] = v
+        self.size += n
+
+    def view(self) -> dict[str, np.ndarray]:
+        """The states collected so far (views, no copy)."""
+        return {k: v[:self.size] for k, v in self.arrays.items()}
 
 
 def predict(net: torch.nn.Module, obs: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -296,7 +317,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
     train_env, test_env = make("train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make("test")
-    data = collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states")
+    states = StateSet(collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states"),
+                      args.states + args.dagger_rounds * args.dagger_states)
+    data = states.view()
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
     heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
@@ -311,7 +334,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if round_ > 0:
             extra = collect_states(train_env, args.dagger_states, greedy_behaviour(net, args.dagger_epsilon, args.seed + round_),
                                    0.0, args.seed + round_, progress, f"DAgger round {round_}")
-            data = concat(data, extra)
+            states.append(extra)
+            del extra
+            data = states.view()
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
                                   args.seed + round_, progress, args.augment, int(args.action_code),
