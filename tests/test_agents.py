@@ -15,7 +15,7 @@ AGENTS = sorted(p for p in (Path(__file__).resolve().parents[1] / "agents").iter
 
 
 def test_agents_are_committed() -> None:
-    assert {p.name for p in AGENTS} >= {"quick-intra-iiwa-noconf-s0", "dagger-aug-intra-s0", "memory-dagger-intra-s0"}
+    assert {p.name for p in AGENTS} >= {"quick-intra-iiwa-noconf-s0", "dagger-aug-intra-s0", "memory-dagger-intra-s0", "memory-dagger-aug-inter-s0"}
 
 
 @pytest.mark.parametrize("agent", AGENTS, ids=lambda p: p.name)
