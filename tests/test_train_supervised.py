@@ -104,3 +104,14 @@ def test_dagger_states_grow_in_place_as_a_concatenation_would(env: gym.Env) -> N
     assert states.arrays["obs"] is before and np.shares_memory(data["obs"], before)  # no copy
     with pytest.raises(ValueError, match="exceed the capacity 40"):
         states.append(extra)
+
+
+def test_init_network_with_another_memory_is_refused_naming_the_file(tmp_path, capsys) -> None:
+    from train.supervised import main
+
+    net = SonoNet16(4, 10, 0.25, action_code=True)
+    path = tmp_path / "q_network.pt"
+    torch.save({"net_config": net.config(), "state_dict": net.state_dict()}, path)
+    with pytest.raises(SystemExit):
+        main(["--init", str(path), "--frame-stack", "16", "--action-code", "--out", str(tmp_path / "run")])
+    assert f"--init {path}: the network reads 4 frames" in capsys.readouterr().err

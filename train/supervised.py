@@ -304,6 +304,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.code_dropout and not args.action_code:
         parser.error("--code-dropout drops action codes: it needs --action-code")
+    init_blob = torch.load(args.init, map_location="cpu", weights_only=True) if args.init else None
+    if init_blob is not None:
+        config = init_blob["net_config"]
+        if (config["in_channels"], bool(config.get("action_code"))) != (args.frame_stack, args.action_code):
+            parser.error(f"--init {args.init}: the network reads {config['in_channels']} frames, action code "
+                         f"{bool(config.get('action_code'))}; the run asks for --frame-stack {args.frame_stack}, action code {args.action_code}")
     progress = not args.no_progress
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -325,10 +331,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
     net = SonoNet16(args.frame_stack, NUM_ACTIONS, args.width, action_code=args.action_code, coord_conv=args.coord_conv,
                     aux_outputs=POSE_TARGET_SIZE if args.aux_pose > 0 else 0)
-    if args.init:
-        blob = torch.load(args.init, map_location="cpu", weights_only=True)
-        net = SonoNet16(**blob["net_config"])
-        net.load_state_dict(blob["state_dict"])
+    if init_blob is not None:
+        net = SonoNet16(**init_blob["net_config"])
+        net.load_state_dict(init_blob["state_dict"])
     net.channels_last()
     for round_ in range(args.dagger_rounds + 1):
         if round_ > 0:
