@@ -115,3 +115,33 @@ def test_init_network_with_another_memory_is_refused_naming_the_file(tmp_path, c
     with pytest.raises(SystemExit):
         main(["--init", str(path), "--frame-stack", "16", "--action-code", "--out", str(tmp_path / "run")])
     assert f"--init {path}: the network reads 4 frames" in capsys.readouterr().err
+
+
+def test_robot_flag_images_the_states_at_the_arms_pose_and_evaluates_with_it(monkeypatch) -> None:
+    """``--robot iiwa``: the collected states are the arm's (the probe presses, the tissue
+    under it is compressed, so the images differ from robot none at the same seed), and
+    the closed-loop evaluation moves the probe with the arm too."""
+    import eval.evaluate
+    from train.supervised import build_parser, closed_loop, make_env
+
+    volumes = phantom_volumes(1, voxel_mm=2.0)
+    states = {}
+    for robot in ("none", "iiwa"):
+        args = build_parser().parse_args(["--robot", robot, "--image-shape", "32", "32"])
+        env = make_env(args, "train", volumes=volumes, max_steps=6)
+        assert env.unwrapped.robot == robot
+        states[robot] = collect_states(env, 6, None, 1.0, seed=0, progress=False)
+        env.close()
+    np.testing.assert_array_equal(states["none"]["expert"][:1], states["iiwa"]["expert"][:1])  # same start, same label
+    assert not np.array_equal(states["none"]["obs"], states["iiwa"]["obs"])  # but compressed images
+
+    seen = {}
+
+    def fake_evaluate(policies, **kwargs):
+        seen.update(kwargs)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(eval.evaluate, "evaluate", fake_evaluate)
+    with pytest.raises(RuntimeError, match="stop here"):
+        closed_loop(SonoNet16(4, 10, 0.25), "intra", "test", 2.0, (32, 32), 1, False, robot="iiwa")
+    assert seen["robot"] == "iiwa"

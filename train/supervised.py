@@ -28,6 +28,9 @@ so they cover the poses a learning agent visits. ``--dagger-rounds K`` then runs
 random actions), the expert labels the states it visits, they join the data set and the
 network is trained again. Finally the network's greedy policy is run closed-loop with
 :func:`eval.evaluate.evaluate`'s protocol on the test split and on the training volumes.
+``--robot iiwa`` images every state (training, held-out, test and closed loop) at the
+pose the arm reaches, with the tissue compressed under the probe, as a DQN trained with
+the arm sees it.
 Everything is written to ``--out/supervised.json``.
 """
 
@@ -46,6 +49,7 @@ import torch
 import torch.nn.functional as F
 
 import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
+from sono_mj.backends import use_headless_gl
 from sono_mj.task import ACTION_NAMES, NUM_ACTIONS
 from train.aux import POSE_TARGET_SIZE, aux_pose_loss, goal_in_probe
 from train.sononet import SonoNet16
@@ -251,8 +255,10 @@ def greedy_behaviour(net: torch.nn.Module, epsilon: float, seed: int) -> Behavio
 
 
 def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float, image_shape: tuple[int, int],
-                max_volumes: int | None, progress: bool, action_code: bool = False, frame_stack: int = 4) -> dict[str, Any]:
-    """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol."""
+                max_volumes: int | None, progress: bool, action_code: bool = False, frame_stack: int = 4,
+                robot: str = "none") -> dict[str, Any]:
+    """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol, the
+    probe moved by ``robot`` (the backend it was trained with)."""
     from eval.evaluate import evaluate
     from eval.policy import QNetworkPolicy
     from train.dqn import row_figures
@@ -262,13 +268,24 @@ def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float,
         env_kwargs["action_code"] = True
     policy = QNetworkPolicy(net, label="supervised", env_kwargs=env_kwargs, threads=None)
     result = evaluate([(policy, "checkpoint", "supervised")], setting=setting, split=split, voxel_mm=voxel_mm,
-                      max_volumes=max_volumes, progress=progress)
-    return {"split": split, **row_figures(result.rows[0].summary)}
+                      max_volumes=max_volumes, progress=progress, robot=robot)
+    return {"split": split, "robot": robot, **row_figures(result.rows[0].summary)}
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def make_env(args: argparse.Namespace, split: str, **extra: Any) -> gym.Env:
+    """The run's environment on ``split``: every state is imaged at the pose that
+    ``args.robot`` reaches (with the iiwa the probe presses and the tissue is compressed,
+    so an imitator trained with ``none`` meets images it never saw)."""
+    return gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,
+                    image_shape=tuple(args.image_shape), frame_stack=args.frame_stack, mode="train", robot=args.robot,
+                    **({"action_code": True} if args.action_code else {}), **extra)
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m train.supervised", description=__doc__.split("\n\n")[0])
     parser.add_argument("--setting", default="intra", choices=("intra", "inter"))
+    parser.add_argument("--robot", default="none", choices=("none", "iiwa", "iiwa-kinematic"),
+                        help="pose backend of every collected state and of the closed-loop evaluation")
     parser.add_argument("--voxel-mm", type=float, default=1.0)
     parser.add_argument("--image-shape", type=int, nargs=2, default=(64, 64))
     parser.add_argument("--width", type=float, default=0.5, help="SonoNet-16 channel multiplier")
@@ -301,7 +318,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--out", default="runs/supervised")
     parser.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
+    use_headless_gl()  # before mujoco is first imported (--robot iiwa); a user's MUJOCO_GL stays
     if args.code_dropout and not args.action_code:
         parser.error("--code-dropout drops action codes: it needs --action-code")
     init_blob = torch.load(args.init, map_location="cpu", weights_only=True) if args.init else None
@@ -317,17 +340,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     shape = tuple(args.image_shape)
-    make = lambda split, **extra: gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,  # noqa: E731
-                                           image_shape=shape, frame_stack=args.frame_stack, mode="train",
-                                           **({"action_code": True} if args.action_code else {}), **extra)
     report: dict[str, Any] = {"args": vars(args), "rounds": []}
     t0 = time.perf_counter()
-    train_env, test_env = make("train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make("test")
+    train_env, test_env = make_env(args, "train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make_env(args, "test")
     states = StateSet(collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states"),
                       args.states + args.dagger_rounds * args.dagger_states)
     data = states.view()
     test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
-    heldout_env = make("train") if (args.extra_patients or args.extra_scans) else train_env
+    heldout_env = make_env(args, "train") if (args.extra_patients or args.extra_scans) else train_env
     heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
     net = SonoNet16(args.frame_stack, NUM_ACTIONS, args.width, action_code=args.action_code, coord_conv=args.coord_conv,
                     aux_outputs=POSE_TARGET_SIZE if args.aux_pose > 0 else 0)
@@ -364,7 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "frame_stack": args.frame_stack},
                out / "q_network.pt")
     report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress, args.action_code,
-                                         args.frame_stack)
+                                         args.frame_stack, args.robot)
                              for split in ("test", "train")]
     report["seconds"] = time.perf_counter() - t0
     (out / "supervised.json").write_text(json.dumps(report, indent=2))
