@@ -17,7 +17,14 @@
   origin at the centre of the probe face, z_P along the beam into the patient, y_P
   along the transducer array, x_P normal to the image plane.
 
-  Contact: only the 2 mm tip sphere touches the patient (contype 1 / conaffinity 1).
+  Contact models (sono_mj.robot.scene.SceneOptions.probe_contact; docs/robot.md, "Probe
+  contact models"): "tip" (default, below) or "face": the scene then switches the tip off
+  (contype 0) and adds 21 spheres "probe_face_contact<k>" to this body, r 0.003, whose
+  surfaces touch the face's arc from inside at 7 angles over +-35 deg, in rows at
+  x = -8, 0, +8 mm (sono_mj.robot.scene.face_contact_spheres), against a soft contact
+  (solref 30 ms / 1, solimp 0.5-0.7: the face sinks ~0.2 mm at 5 N) with the same gel friction.
+
+  Tip model: only the 2 mm tip sphere touches the patient (contype 1 / conaffinity 1).
   Friction is the patient's (the height field has the higher priority: condim 3, gel
   friction mu = 0.1, sono_mj.robot.scene.SceneOptions.contact_friction). The sphere stands
   for the acoustic coupling point at the face centre: a rigid 50 mm arc would roll off its
@@ -25,7 +32,8 @@
   modelled in the image, sono_mj/compression.py). Tilted by beta against the skin normal, the sphere
   holds the face centre r (1 - cos beta) above the skin (0.27 mm at 30 deg); the backend
   aims its IK at that point so the servo and the contact agree. The curved face and the handle are visual only.
-  The site "probe_touch" covers the tip for the touch sensor (normal contact force, N).
+  The site "probe_touch" (a box 28 x 64 x 28 mm about z = 0.150) covers the tip and the face
+  spheres for the touch sensor (normal contact force, N, of this body's colliding geoms).
 -->
 <mujoco model="c5_1b_probe">
   <compiler angle="radian"/>
@@ -58,7 +66,7 @@
             contype="1" conaffinity="1" condim="1" solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"
             priority="1" group="3" rgba="0.1 0.6 1 1"/>
       <site name="probe_face" pos="0 0 0.160" size="0.002" rgba="0 1 0 1" group="4"/>
-      <site name="probe_touch" type="sphere" pos="0 0 0.157" size="0.006" rgba="0 0 1 0.3" group="5"/>
+      <site name="probe_touch" type="box" pos="0 0 0.150" size="0.014 0.032 0.014" rgba="0 0 1 0.3" group="5"/>
     </body>
   </worldbody>
   <sensor>

@@ -27,7 +27,8 @@ analytic curved back of the tests (1 mm voxels, 110 x 150 mm):
 Timings are single-threaded wall time (``OMP/MKL`` threads do not matter: MuJoCo and
 daqp run on one core). ``python -m benchmarks.bench_robot [--quick]`` prints the JSON;
 ``--cohort N`` instead prints the tracking and force of the arm on the first N volumes of
-the cohort's intra test split (1 mm; :func:`cohort_tracking`).
+the cohort's intra test split (1 mm; :func:`cohort_tracking`); ``--contacts N`` the two
+contact models of the probe (tip, face) side by side on them (:func:`contact_models`).
 """
 
 from __future__ import annotations
@@ -213,9 +214,100 @@ def cohort_tracking(volumes: int = 3, actions: int = 40) -> list[dict]:
     return rows
 
 
+def _tilt_slides(surface, start):
+    """Tilting and sliding: 5 deg steps to 30 deg about +-x_P and +-y_P from ``start``, each
+    followed by four 4 mm slides along the tilted probe's x_P and y_P (the task's moves)."""
+    from sono_mj.pose import ProbePose, rotation_about
+    from sono_mj.task import horizontal_direction
+
+    episodes = []
+    for axis in "xy":
+        for sign in (1.0, -1.0):
+            pose, seq = start, []
+            for _ in range(6):
+                pose = ProbePose(pose.position, pose.rotation @ rotation_about(axis, sign * np.deg2rad(5.0)))
+                seq.append(pose)
+            for k in range(4):
+                p = pose.position + 4e-3 * horizontal_direction(pose.x_axis if k % 2 == 0 else pose.y_axis)
+                p[2] = surface.height(p[0], p[1])
+                pose = ProbePose(p, pose.rotation)
+                seq.append(pose)
+            episodes.append((start, seq))
+    return episodes
+
+
+def contact_models(volumes: int = 3, actions: int = 40) -> dict:
+    """The probe's two contact models (``probe_contact="tip"`` and ``"face"``) in one run, on the
+    first ``volumes`` volumes of the cohort's intra test split (1 mm): per volume ``actions``
+    random actions (as :func:`run`) from random starts and the tilt-and-slide sequences of
+    :func:`_tilt_slides` from the first start; each episode runs with the tip, then the face
+    (interleaved, so both see the same machine load). Per model over the moves that are
+    ``"ok"``: settled tangential error (mm) and orientation error (deg), median and max; the
+    settled contact force range (N); the face centre's normal offset from the skin (mm, range);
+    contact loss during the moves (``contact_lost_ms``: moves with any, the longest, the sum)
+    and settled contact loss (``contact_lost`` events); the median CPU time per move (ms) and
+    the face's ratio to the tip. The moves of the tilt sequences are reported separately too."""
+    from sono_mj.backends import make_backend
+    from sono_mj.env import default_volumes
+    from sono_mj.surface import extract_surface
+
+    rng = np.random.default_rng(0)
+    models = ("tip", "face")
+    rec = {m: {k: [] for k in ("tang", "deg", "force", "normal", "lost", "cpu", "event", "tilt", "status")} for m in models}
+    for volume in default_volumes("intra", "test", voxel_mm=1.0)[:volumes]:
+        surface = extract_surface(volume)
+        backends = {m: make_backend("iiwa", check_reachability=False, probe_contact=m) for m in models}
+        for b in backends.values():
+            b.load(volume, surface)
+        randoms = _commands(volume, surface, rng, actions)
+        episodes = [(e, False) for e in randoms] + [(e, True) for e in _tilt_slides(surface, randoms[0][0])]
+        for (start, seq), tilted in episodes:
+            for m in models:
+                backend, r = backends[m], rec[m]
+                backend.reset(start, np.random.default_rng(1))
+                for commanded in seq:
+                    c = time.process_time()
+                    info = backend.move(commanded).info
+                    r["cpu"].append(time.process_time() - c)
+                    r["status"].append(info["robot_status"])
+                    if info["robot_status"] != "ok":
+                        continue
+                    r["tang"].append(info["tangential_error_mm"])
+                    r["deg"].append(info["tracking_error_deg"])
+                    r["force"].append(info["contact_force"])
+                    r["normal"].append(info["normal_offset_mm"])
+                    r["lost"].append(info["contact_lost_ms"])
+                    r["event"].append(info["contact_lost"])
+                    r["tilt"].append(tilted)
+        for b in backends.values():
+            b.close()
+    out: dict = {}
+    for m in models:
+        r = {k: np.asarray(v) for k, v in rec[m].items()}
+        row = {"moves": int(len(r["status"])), "ok": int((r["status"] == "ok").sum()),
+               "cpu_ms_median": _median_ms(list(r["cpu"]))}
+        for label, sel in (("all", np.ones(len(r["tang"]), bool)), ("tilt_slide", r["tilt"])):
+            row[label] = {
+                "moves": int(sel.sum()),
+                "tangential_mm": [round(float(np.median(r["tang"][sel])), 3), round(float(r["tang"][sel].max()), 3)],
+                "orientation_deg": [round(float(np.median(r["deg"][sel])), 3), round(float(r["deg"][sel].max()), 3)],
+                "force_n": [round(float(r["force"][sel].min()), 2), round(float(r["force"][sel].max()), 2)],
+                "normal_offset_mm": [round(float(r["normal"][sel].min()), 2), round(float(r["normal"][sel].max()), 2)],
+                "moves_with_contact_loss": int((r["lost"][sel] > 0).sum()),
+                "contact_lost_ms_max": round(float(r["lost"][sel].max()), 1),
+                "contact_lost_ms_sum": round(float(r["lost"][sel].sum()), 1),
+                "settled_contact_lost": int(r["event"][sel].sum()),
+            }
+        out[m] = row
+    out["cpu_ratio_face_to_tip"] = round(out["face"]["cpu_ms_median"] / max(out["tip"]["cpu_ms_median"], 1e-9), 2)
+    return out
+
+
 if __name__ == "__main__":
     args = sys.argv[1:]
-    if "--cohort" in args:
+    if "--contacts" in args:
+        print(json.dumps(contact_models(int(args[args.index("--contacts") + 1])), indent=2))
+    elif "--cohort" in args:
         print(json.dumps(cohort_tracking(int(args[args.index("--cohort") + 1])), indent=2))
     else:
         print(json.dumps(run(quick="--quick" in args), indent=2))

@@ -100,7 +100,7 @@ from sono_mj.robot.control import expmap as _expmap
 from sono_mj.robot.ik import IKResult, ProbeIK
 from sono_mj.robot.kinematics import DH_D, JOINT_NAMES, JOINT_SPEEDS, SHOULDER_TO_WRIST
 from sono_mj.robot.reconfigure import joint7_room, joint_margin, linear_path, wrist_seeds
-from sono_mj.robot.scene import SceneOptions, build_scene, default_base_pose
+from sono_mj.robot.scene import PROBE_CONTACTS, SceneOptions, build_scene, default_base_pose
 
 if TYPE_CHECKING:
     from sono_mj.surface import SurfaceMap
@@ -268,6 +268,9 @@ class IiwaBackend:
         force_limit: contact force (N) above which ``info["cost"]`` counts the excess.
         tilt_limit_deg: probe tilt against the skin normal (deg) above which the cost counts
             the excess (the task's 30 deg).
+        probe_contact: the probe's contact model on the skin, ``"tip"`` or ``"face"``
+            (``SceneOptions.probe_contact``; None: the scene options'); e.g.
+            ``gym.make("SonoMJ/ProbeNav-v0", robot="iiwa", robot_options={"probe_contact": "face"})``.
     """
 
     name = "iiwa"
@@ -298,6 +301,7 @@ class IiwaBackend:
         tissue: TissueModel | None = None,
         force_limit: float = 10.0,
         tilt_limit_deg: float = 30.0,
+        probe_contact: str | None = None,
     ) -> None:
         if move_time <= 0 or settle_time < 0 or max_settle_time < 0 or chunk < 1:
             raise ConfigurationError(
@@ -309,6 +313,10 @@ class IiwaBackend:
         self.options = scene_options or SceneOptions()
         if press_force is not None:
             self.options = replace(self.options, press_force=self._check_force(press_force))
+        if probe_contact is not None:
+            if probe_contact not in PROBE_CONTACTS:
+                raise ConfigurationError(f"probe_contact must be one of {PROBE_CONTACTS}, got {probe_contact!r}")
+            self.options = replace(self.options, probe_contact=probe_contact)
         self.tissue = tissue or TissueModel()
         if not (force_limit > 0 and 0 < tilt_limit_deg < 180):
             raise ConfigurationError(f"force_limit (N) and tilt_limit_deg must be positive, got {force_limit}, {tilt_limit_deg}")
@@ -370,6 +378,7 @@ class IiwaBackend:
         self.options = replace(self.options, press_force=self._check_force(force))
         if self.model is not None:
             self.ctrl.press_depth = self.options.press_force / self.options.k_normal
+            self._update_sink()
             self.data.ctrl[self.ctrl.cart[2]] = -self.ctrl.press_depth
 
     def nominal_contact(self) -> dict[str, float]:
@@ -441,6 +450,7 @@ class IiwaBackend:
         self.home = self.model.key("home").qpos[self.ctrl.qadr].copy()
         self.shoulder = self.base_pos + np.array([0.0, 0.0, DH_D[0]])
         self.tip_radius = float(self.model.geom_size[self.model.geom("probe_tip").id, 0])
+        self._contact_geometry()
         self._limits = self.model.jnt_range[: len(JOINT_NAMES)].copy()
         if self.model.nv != len(JOINT_NAMES) or not np.array_equal(self.ctrl.vadr, np.arange(len(JOINT_NAMES))):
             raise ConfigurationError(f"the scan scene must have the 7 arm joints as its only dofs, got nv={self.model.nv}")
@@ -816,15 +826,49 @@ class IiwaBackend:
             raise PoseError(f"the iiwa backend needs a ProbePose, got {type(pose).__name__}")
         return pose
 
-    def _ik_target(self, pose: ProbePose) -> ProbePose:
-        """Where the face centre rests when the tip sphere touches the skin at the commanded point.
+    @property
+    def probe_contact(self) -> str:
+        """The probe's contact model on the skin: ``"tip"`` or ``"face"`` (``SceneOptions.probe_contact``)."""
+        return self.options.probe_contact
 
-        A sphere of radius r whose lowest point (along z_P) is the face centre touches the
-        tangent plane with normal n when the centre sits ``r (1 + <z_P, n>)`` above it.
+    def _contact_geometry(self) -> None:
+        """The probe's colliding spheres in the probe frame P (centres ``(k, 3)``, one radius) and
+        the face's nominal sink into the skin under the press (m; 0 for the stiff tip contact)."""
+        m = self.model
+        site = m.site("probe_face")
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == site.bodyid[0] and m.geom_contype[g]]
+        if not geoms or any(m.geom_type[g] != mujoco.mjtGeom.mjGEOM_SPHERE for g in geoms):
+            raise ConfigurationError("the probe's contact geoms must be spheres (SceneOptions.probe_contact)")
+        # the site probe_face has the body's orientation: P = body frame shifted to the face centre
+        self._contact_centres = np.array([m.geom_pos[g] - site.pos for g in geoms])
+        self._contact_radius = float(m.geom_size[geoms[0], 0])
+        self._contact_geoms = np.array(geoms)
+        self._update_sink()
+
+    def _update_sink(self) -> None:
+        face = self.options.probe_contact == "face"
+        self._sink = self.options.face_sink_per_newton * self.options.press_force if face else 0.0
+
+    def contact_lift(self, rotation: np.ndarray, normal: np.ndarray) -> float:
+        """Height (m) of the face centre above the skin's tangent plane (outward normal ``normal``)
+        when the probe, turned by ``rotation`` (columns x_P, y_P, z_P), rests on it under the press.
+
+        The lowest of the contact spheres (centres ``c_k`` in P, radius ``r``) touches the plane
+        when the face centre sits ``r - min_k <R c_k, n>`` above it; less the contact's nominal
+        sink (``face_sink_per_newton`` x press, face model). The tip (one sphere, ``c = -r z_P``):
+        ``r (1 + <z_P, n>)``, 0.27 mm at 30 deg; the face: ``R (1 - cos beta)`` rolled in-plane on
+        the arc (6.7 mm at 30 deg; up to 0.24 mm less between two spheres' angles), the edge row's
+        ``8 mm sin beta + r (1 - cos beta)`` tilted out of plane (4.4 mm at 30 deg), less the sink.
         """
+        heights = self._contact_centres @ (np.asarray(rotation).T @ normal)
+        return self._contact_radius - float(heights.min()) - self._sink
+
+    def _ik_target(self, pose: ProbePose) -> ProbePose:
+        """Where the face centre rests when the probe's contact touches the skin at the commanded
+        point (:meth:`contact_lift` along the skin normal there)."""
         n = self.fast.normal(float(pose.position[0]), float(pose.position[1]))
-        lift = self.tip_radius * (1.0 + float(pose.z_axis @ n))
-        return pose.with_position(pose.position + lift * n) if lift > 0 else pose
+        lift = self.contact_lift(pose.rotation, n)
+        return pose.with_position(pose.position + lift * n) if lift != 0 else pose
 
     def _failure_status(self, target: ProbePose, res: IKResult) -> str:
         wrist = target.position - FACE_TO_WRIST * target.z_axis
@@ -1019,7 +1063,7 @@ class IiwaBackend:
                 f = -f
             frames.append(f)
             normals.append(frame[:, 2])
-            lifts.append(self.tip_radius * (1.0 + float(pose.z_axis @ frame[:, 2])))
+            lifts.append(self.contact_lift(pose.rotation, frame[:, 2]))
         dq_n, damp = [], []
         for i in range(1, len(poses)):
             jac = self._site_jacobian(knots[i])

@@ -58,6 +58,37 @@ _PROBE_PREFIX = "c5/"
 #: transverse orientation.
 PROBE_MOUNT_YAW = np.pi / 2
 
+#: Contact models of the probe on the skin (``SceneOptions.probe_contact``): ``"tip"``, the 2 mm
+#: sphere at the face centre (the acoustic coupling point); ``"face"``, the curved array face
+#: as spheres along its arc (:func:`face_contact_spheres`, docs/robot.md "Probe contact models").
+PROBE_CONTACTS = ("tip", "face")
+#: Face centre in the probe body frame (m along the beam; the site ``probe_face``).
+FACE_CENTRE_Z = 0.160
+#: The face's arc: radius (m, sono_mj.imaging.ConvexProbe's 50 mm) and the half angle (deg) the
+#: contact spheres cover (the arc spans +-35 deg).
+FACE_ARC_RADIUS, FACE_ARC_HALF_DEG = 0.050, 35.0
+#: Contact spheres: radius (m), count along the arc, positions across it (x_P, m: the face is
+#: 22 mm thick, the outer rows' spheres reach its edges at +-11 mm).
+FACE_SPHERE_RADIUS, FACE_ARC_SPHERES, FACE_ROWS_X = 0.003, 7, (-0.008, 0.0, 0.008)
+
+
+def face_contact_spheres() -> np.ndarray:
+    """Centres (k, 3) of the face model's contact spheres in the probe frame P (origin at the face
+    centre, z_P along the beam), all of radius ``FACE_SPHERE_RADIUS``.
+
+    The arc of radius ``R`` has its centre at ``z = -R``; a sphere of radius ``r`` whose centre is
+    at ``(x, (R - r) sin phi, (R - r) cos phi - R)`` touches the arc from inside at angle ``phi``
+    (its surface reaches the arc there and nowhere outside it). ``FACE_ARC_SPHERES`` angles evenly
+    over ``+-FACE_ARC_HALF_DEG``, one row at each ``FACE_ROWS_X``: between two angles
+    ``dphi`` apart the envelope lies at most ``(R - r)(1 - cos(dphi / 2))`` inside the arc
+    (0.24 mm for 7 spheres over 70 deg), so rolling the face on the skin lifts its centre
+    up to that much less than the exact arc would (exact at the spheres' angles).
+    """
+    big, r = FACE_ARC_RADIUS, FACE_SPHERE_RADIUS
+    phi = np.deg2rad(np.linspace(-FACE_ARC_HALF_DEG, FACE_ARC_HALF_DEG, FACE_ARC_SPHERES))
+    arc = np.column_stack([(big - r) * np.sin(phi), (big - r) * np.cos(phi) - big])
+    return np.array([[x, y, z] for x in FACE_ROWS_X for y, z in arc])
+
 
 @dataclass(frozen=True)
 class SceneOptions:
@@ -91,6 +122,16 @@ class SceneOptions:
             metres (equipment beside the bed); they collide with the arm as the bed does.
         body: add the patient's body around the skin patch (:func:`add_body`); it collides
             with the arm (and the probe) as the bed does.
+        probe_contact: what of the probe touches the skin (:data:`PROBE_CONTACTS`): ``"tip"``
+            the 2 mm sphere at the face centre with the stiff contact ``contact_solref`` /
+            ``contact_solimp``; ``"face"`` the curved face (:func:`face_contact_spheres`) with
+            the soft, tissue-like contact ``face_solref`` / ``face_solimp`` (docs/robot.md).
+        face_solref, face_solimp: MuJoCo solref / solimp of the face-skin contact
+            (``probe_contact="face"``); the defaults give about ``face_sink_per_newton`` of
+            penetration per newton of press.
+        face_sink_per_newton: penetration (m/N) of the face into the skin per newton of normal
+            force under ``face_solref`` / ``face_solimp`` (measured, docs/robot.md); the backend
+            aims the face centre this much per newton below the skin so servo and contact agree.
     """
 
     timestep: float = 0.002
@@ -112,6 +153,10 @@ class SceneOptions:
     offscreen: tuple[int, int] = (1280, 960)
     obstacles: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
     body: bool = True
+    probe_contact: str = "tip"
+    face_solref: tuple[float, float] = (0.03, 1.0)
+    face_solimp: tuple[float, float, float, float, float] = (0.5, 0.7, 0.002, 0.5, 2.0)
+    face_sink_per_newton: float = 4e-5
 
 
 #: Clearance (m) of the body's highest point below the skin patch's lowest sample: the body never
@@ -185,6 +230,8 @@ def build_scene(
     opt = options or SceneOptions()
     if opt.hfield_resolution <= 0:
         raise ConfigurationError(f"hfield_resolution must be positive (m), got {opt.hfield_resolution}")
+    if opt.probe_contact not in PROBE_CONTACTS:
+        raise ConfigurationError(f"probe_contact must be one of {PROBE_CONTACTS}, got {opt.probe_contact!r}")
     if not opt.contact_friction >= 0:
         raise ConfigurationError(f"contact_friction must be >= 0, got {opt.contact_friction}")
     spec = mujoco.MjSpec.from_file(str(IIWA_XML))
@@ -225,6 +272,19 @@ def build_scene(
     for sensor in spec.sensors:
         sensor.objname = _strip(sensor.objname)
 
+    # -- the probe's contact with the skin: the tip sphere (in the XML) or the face's spheres
+    face = opt.probe_contact == "face"
+    if face:
+        tip = spec.geom("probe_tip")
+        tip.contype = tip.conaffinity = 0
+        centre = np.array([0.0, 0.0, FACE_CENTRE_Z])
+        probe_body = spec.body("probe")
+        for k, c in enumerate(face_contact_spheres()):
+            probe_body.add_geom(
+                name=f"probe_face_contact{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[FACE_SPHERE_RADIUS, 0, 0],
+                pos=centre + c, mass=1e-5, contype=1, conaffinity=1, condim=1, group=3, rgba=[0.1, 0.6, 1, 1],
+            )
+
     # -- joint trajectory servo gains
     for i in range(1, 8):
         spec.actuator(f"posture{i}").set_to_position(kp=opt.k_joint)
@@ -240,13 +300,14 @@ def build_scene(
         joint.actgravcomp = True
 
     # -- contact counters for the along-the-motion checks: contacts of the whole arm
-    #    (subtree of the base, probe included) and of the probe tip; more of the first
-    #    than of the second means an arm geom touches something
+    #    (subtree of the base, probe included) and of the probe's own geoms (only its contact
+    #    geoms collide: the tip, or the face's spheres); more of the first than of the second
+    #    means an arm geom touches something
     found = [1, 0, 1]  # data="found" (number of matching contacts), no reduction, num=1
     spec.add_sensor(name="arm_contacts", type=mujoco.mjtSensor.mjSENS_CONTACT,
                     objtype=mujoco.mjtObj.mjOBJ_XBODY, objname="base", intprm=found)
     spec.add_sensor(name="tip_contacts", type=mujoco.mjtSensor.mjSENS_CONTACT,
-                    objtype=mujoco.mjtObj.mjOBJ_GEOM, objname="probe_tip", intprm=found)
+                    objtype=mujoco.mjtObj.mjOBJ_BODY, objname="probe", intprm=found)
 
     # -- patient height field
     xs, ys, _ = surface.heightmap(resolution=opt.hfield_resolution)
@@ -269,7 +330,8 @@ def build_scene(
         name="patient", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="patient", pos=[cx, cy, zmin],
         rgba=[0.86, 0.68, 0.58, 0.4], contype=PATIENT_CONTYPE, conaffinity=PATIENT_CONAFFINITY,
         condim=3 if opt.contact_friction > 0 else 1, friction=[max(opt.contact_friction, 0.0), 0.005, 0.0001],
-        solref=list(opt.contact_solref), solimp=list(opt.contact_solimp), priority=2,
+        solref=list(opt.face_solref if face else opt.contact_solref),
+        solimp=list(opt.face_solimp if face else opt.contact_solimp), priority=2,
     )
     # -- the examination bed (the patient lies prone along y)
     bed_top = zmin - opt.hfield_base - 0.12
