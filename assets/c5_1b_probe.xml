@@ -22,7 +22,11 @@
   (contype 0) and adds 21 spheres "probe_face_contact<k>" to this body, r 0.003, whose
   surfaces touch the face's arc from inside at 7 angles over +-35 deg, in rows at
   x = -8, 0, +8 mm (sono_mj.robot.scene.face_contact_spheres), against a soft contact
-  (solref 30 ms / 1, solimp 0.5-0.7: the face sinks ~0.2 mm at 5 N) with the same gel friction.
+  (solref 30 ms / 1, solimp 0.5-0.7: 0.6 mm of penetration at 5 N on one sphere, 0.2 mm
+  upright where three share it) with the same gel friction (mu = 0.1). The face then rests
+  where its arc puts it (rolled 30 deg in plane, its centre 6.7 mm above the skin); the
+  backend aims so that the central beam enters the skin at the commanded point (the image's
+  and the task's probe frame).
 
   Tip model: only the 2 mm tip sphere touches the patient (contype 1 / conaffinity 1).
   Friction is the patient's (the height field has the higher priority: condim 3, gel

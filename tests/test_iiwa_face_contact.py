@@ -125,13 +125,15 @@ def test_tilting_to_30_deg_and_sliding_keeps_contact_and_force(face, axis, sign)
         assert info["tangential_error_mm"] < 0.5 and info["tracking_error_deg"] < 0.5, (kind, k)
         names, force = probe_contacts(backend)
         assert force == pytest.approx(info["contact_force"], abs=0.05)
-        # the face centre rests where the contact geometry puts it (the servo aims there)
-        n = surface.normal(pose.position[0], pose.position[1])
-        expected = backend.contact_lift(pose.rotation, n) * 1e3
-        assert info["normal_offset_mm"] == pytest.approx(expected, abs=0.5), (kind, k)
-        checked.append(info["normal_offset_mm"])
-    if axis == "x":  # rolled 30 deg in plane on the 50 mm arc: R (1 - cos 30 deg) = 6.7 mm, less the sink
-        assert 5.5 < checked[5] < 7.2, checked
+        # the achieved pose is the coupling point: the beam from the face centre enters the skin
+        # at the commanded point; the face centre rests where the contact geometry on the skin
+        # puts it (the servo aims there)
+        assert abs(info["normal_offset_mm"]) < 0.3, (kind, k, info["normal_offset_mm"])
+        expected = backend._rest_lift(backend._foot(pose)) * 1e3
+        assert info["face_height_mm"] == pytest.approx(expected, abs=0.3), (kind, k)
+        checked.append(info["face_height_mm"])
+    if axis == "x":  # rolled 30 deg in plane on the 50 mm arc: R (1 - cos 30 deg) = 6.7 mm on a plane
+        assert 4.5 < checked[5] < 7.0, checked
         assert all(n.startswith("probe_face_contact") for n in names)
     else:  # onto the edge row at x_P = +-8 mm: 8 mm sin 30 + r (1 - cos 30) = 4.4 mm
         assert 3.5 < checked[5] < 4.8, checked

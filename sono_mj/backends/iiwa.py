@@ -112,6 +112,9 @@ FACE_TO_WRIST = 0.160 + DH_D[6]
 #: of the path: below it the contact force is the spring's alone; a probe lifted further
 #: (arm dynamics) is pulled back by the joint servo.
 FLOAT_DOWN, FLOAT_UP = 2e-3, 1e-4
+#: FLOAT_UP of the face model (m): its soft contact and the rest height predicted on the skin
+#: under 21 spheres leave a few tenths of a millimetre to the force control.
+FLOAT_UP_FACE = 1e-3
 #: Joint-7 room (rad) below which the reachability check does not require 30 deg tilts.
 J7_ROOM = 0.25
 #: A reset looks at the wrist-flipped configurations when joint 7 has less room than this (rad)
@@ -591,7 +594,8 @@ class IiwaBackend:
         self._violation, self._steps = None, 0
         best = None
         seed = self._seed(start)
-        target = self._ik_target(start)
+        foot = self._foot(start)
+        target = self._ik_target(foot)
         for q0 in (seed, self.home):
             res = self.ik.solve(target, q0, q_posture=q0, max_iters=300, dt=0.1)
             if best is None or (res.converged and not best.converged) or res.position_error < best.position_error:
@@ -601,12 +605,12 @@ class IiwaBackend:
                 break
         if best.converged and joint7_room(best.q, self._limits) < START_ROOM:
             best = self._roomiest([best, *self._configurations(target, best.q)]) or best
-        status = self._failure_status(start, best)
+        status = self._failure_status(foot, best)
         d = self.data
         mujoco.mj_resetDataKeyframe(self.model, d, self.model.key("home").id)
         d.qpos[self.ctrl.qadr] = best.q
         d.qvel[:] = 0.0
-        self.ctrl.set_target(start.position, start.rotation)
+        self.ctrl.set_target(foot.position, foot.rotation)
         self.ctrl.set_joint_reference(best.q)
         mujoco.mj_forward(self.model, d)
         lost = 0.0
@@ -643,11 +647,12 @@ class IiwaBackend:
             return self.reset(commanded)
         self._violation, self._steps = None, 0
         q_start = self.ctrl.q
-        current = self.ctrl.site_pose()
-        res = self.ik.solve(self._ik_target(commanded), q_start, max_iters=self.ik_iterations)
-        status = self._failure_status(commanded, res)
+        site = self.ctrl.site_pose()
+        current, goal = self._site_foot(site), self._foot(commanded)
+        res = self.ik.solve(self._ik_target(goal), q_start, max_iters=self.ik_iterations)
+        status = self._failure_status(goal, res)
         if status == "joint_limit" and self.reconfigure:
-            return self._reconfigure(current, commanded, q_start, res)
+            return self._reconfigure(site, commanded, q_start, res)
         if status != "ok":
             self._restore_valid()
             return self._result(commanded, status, res, 0.0)
@@ -655,8 +660,8 @@ class IiwaBackend:
         if not self.dynamics:
             self._write_joints(res.q, commanded)
         else:
-            knots, poses = self._joint_knots(current, commanded, q_start, res.q)
-            unstable, lost = self._trajectory(current, commanded, knots, poses)
+            knots, poses = self._joint_knots(current, goal, q_start, res.q)
+            unstable, lost = self._trajectory(current, goal, knots, poses)
             failure = self._settled_failure(unstable)
             if failure:
                 self._restore_valid()
@@ -703,7 +708,8 @@ class IiwaBackend:
         ``info["reconfiguration"]`` holds the lift, the simulated time and the joint path.
         No plan: ``"joint_limit"`` as without reconfiguration.
         """
-        target = self._ik_target(commanded)
+        goal = self._foot(commanded)
+        target = self._ik_target(goal)
         room_now = joint7_room(q_start, self._limits)
         candidates = [c for c in self._configurations(target, q_start) if joint7_room(c.q, self._limits) >= room_now + RECONFIGURE_GAIN]
         candidates = [c for c in candidates if joint_margin(c.q, self._limits) >= JOINT_MARGIN]
@@ -731,7 +737,7 @@ class IiwaBackend:
         if not self.dynamics:
             self._write_joints(cand.q, commanded)
         else:
-            frame_quat = mat2quat(self.fast.frame(float(commanded.position[0]), float(commanded.position[1]))[1])
+            frame_quat = mat2quat(self.fast.frame(float(goal.position[0]), float(goal.position[1]))[1])
             # the descent aims LANDING_DEPTH into the skin, so contact is made before the settle
             down = self.ik.solve(target.with_position(target.position + LANDING_DEPTH * target.z_axis), cand.q,
                                  max_iters=self.config_iterations, dt=0.1)
@@ -742,7 +748,7 @@ class IiwaBackend:
                 if unstable:
                     break
             if not unstable:
-                unstable, lost = self._trajectory(commanded, commanded, np.stack([cand.q, cand.q]))
+                unstable, lost = self._trajectory(goal, goal, np.stack([cand.q, cand.q]))
             failure = self._settled_failure(unstable)
             if failure:
                 self._restore_valid()
@@ -843,9 +849,11 @@ class IiwaBackend:
         self._contact_centres = np.array([m.geom_pos[g] - site.pos for g in geoms])
         self._contact_radius = float(m.geom_size[geoms[0], 0])
         self._contact_geoms = np.array(geoms)
+        self._rest_cache: dict[tuple, float] = {}
         self._update_sink()
 
     def _update_sink(self) -> None:
+        """The face's sink (m) on one sphere under the press (0 for the stiff tip contact)."""
         face = self.options.probe_contact == "face"
         self._sink = self.options.face_sink_per_newton * self.options.press_force if face else 0.0
 
@@ -863,12 +871,104 @@ class IiwaBackend:
         heights = self._contact_centres @ (np.asarray(rotation).T @ normal)
         return self._contact_radius - float(heights.min()) - self._sink
 
+    def _rest_lift(self, pose: ProbePose) -> float:
+        """Height (m) along the skin normal ``n`` at ``pose.position`` (a skin point) at which the face
+        centre rests on the skin with the probe turned as ``pose``.
+
+        Tip: :meth:`contact_lift` on the tangent plane. Face: on the skin itself (the 57 mm face
+        spans the back's curvature, the spine's groove): the face centre at ``p + lam n`` puts the
+        spheres at ``p + lam n + R c_k``; ``lam`` (three Newton steps) makes the smallest sphere
+        clearance (:meth:`FastSurface.clearance`) equal to minus the contact's nominal sink.
+        """
+        x, y = float(pose.position[0]), float(pose.position[1])
+        n = self.fast.normal(x, y)
+        if self.options.probe_contact != "face":
+            return self.contact_lift(pose.rotation, n)
+        key = (pose.position.tobytes(), pose.rotation.tobytes(), self._sink)
+        cached = self._rest_cache.get(key)
+        if cached is None:
+            cached = self._rest_cache[key] = self._face_rest(pose, n)
+            if len(self._rest_cache) > 64:
+                self._rest_cache.pop(next(iter(self._rest_cache)))
+        return cached
+
+    def _face_rest(self, pose: ProbePose, n: np.ndarray) -> float:
+        lam = self.contact_lift(pose.rotation, n) + self._sink
+        offsets = self._contact_centres @ pose.rotation.T
+        for _ in range(3):
+            gap = self.fast.clearance(pose.position + lam * n + offsets, self._contact_radius)
+            lam -= float(gap.min())
+        return lam - self._shared_sink(np.sort(gap - gap.min()))
+
+    def _shared_sink(self, gaps: np.ndarray) -> float:
+        """How far (m) the face sinks below first touch: each sphere is a spring of compliance
+        ``face_sink_per_newton`` (m/N), the ``m`` closest (clearances ``gaps``, sorted, the first 0)
+        share the press ``F``: ``d = (F c + sum_{i<m} g_i) / m`` with ``g_{m-1} < d <= g_m``."""
+        budget = self.options.press_force * self.options.face_sink_per_newton
+        total = 0.0
+        for m, g in enumerate(gaps, start=1):
+            total += g
+            d = (budget + total) / m
+            if m == len(gaps) or d <= gaps[m]:
+                return d
+        return 0.0
+
     def _ik_target(self, pose: ProbePose) -> ProbePose:
-        """Where the face centre rests when the probe's contact touches the skin at the commanded
-        point (:meth:`contact_lift` along the skin normal there)."""
+        """Where the face centre rests when the probe's contact touches the skin at ``pose``'s skin
+        point (:meth:`_rest_lift` along the skin normal there)."""
         n = self.fast.normal(float(pose.position[0]), float(pose.position[1]))
-        lift = self.contact_lift(pose.rotation, n)
+        lift = self._rest_lift(pose)
         return pose.with_position(pose.position + lift * n) if lift != 0 else pose
+
+    def _beam_entry(self, centre: np.ndarray, z_axis: np.ndarray) -> np.ndarray:
+        """Where the beam from the face centre ``centre`` along ``z_axis`` meets the skin (three
+        Newton steps on ``z - height(x, y)``)."""
+        t = 0.0
+        for _ in range(4):
+            p = centre + t * z_axis
+            n = self.fast.normal(float(p[0]), float(p[1]))
+            gap = float(p[2] - self.fast.height(float(p[0]), float(p[1]))) * float(n[2])
+            t += gap / max(-float(z_axis @ n), 0.2)
+        return centre + t * z_axis
+
+    def _foot(self, commanded: ProbePose) -> ProbePose:
+        """The skin point (under the face centre along the normal) the physics aims at for
+        ``commanded``. Tip: the commanded point itself. Face: the point whose resting face centre
+        (:meth:`_rest_lift`) has its beam enter the skin at the commanded point (the coupling
+        point, where the image and the task's errors are defined): the face rolled on its arc
+        rides up to ~6 mm above the skin, so its centre sits that far back along ``-z_P``
+        (fixed-point steps, the full miss first, then half of it: where the skin under the rolled
+        face is curved the rest height changes with the foot fast enough for full steps to
+        oscillate; until the beam misses the commanded point by < 0.05 mm, at most 12 steps,
+        the best foot kept)."""
+        if self.options.probe_contact != "face":
+            return commanded
+        foot, best, best_miss = commanded, commanded, np.inf
+        for k in range(12):
+            centre = self._ik_target(foot).position
+            miss = commanded.position - self._beam_entry(centre, commanded.z_axis)
+            size = float(miss @ miss)
+            if size < best_miss:
+                best, best_miss = foot, size
+            if size < 2.5e-9:
+                break
+            p = foot.position + (1.0 if k == 0 else 0.5) * miss
+            p[2] = self.fast.height(float(p[0]), float(p[1]))
+            foot = commanded.with_position(p)
+        return best
+
+    def _site_foot(self, site: ProbePose) -> ProbePose:
+        """The skin point under the face centre ``site`` along the normal (face model; the tip's
+        site pose as it is), the start of a move's skin path."""
+        if self.options.probe_contact != "face":
+            return site
+        p = site.position.copy()
+        for _ in range(2):
+            n = self.fast.normal(float(p[0]), float(p[1]))
+            h = float(p[2] - self.fast.height(float(p[0]), float(p[1]))) * float(n[2])
+            p = p - h * n
+        p[2] = self.fast.height(float(p[0]), float(p[1]))
+        return site.with_position(p)
 
     def _failure_status(self, target: ProbePose, res: IKResult) -> str:
         wrist = target.position - FACE_TO_WRIST * target.z_axis
@@ -1063,7 +1163,7 @@ class IiwaBackend:
                 f = -f
             frames.append(f)
             normals.append(frame[:, 2])
-            lifts.append(self.contact_lift(pose.rotation, frame[:, 2]))
+            lifts.append(self._rest_lift(pose))
         dq_n, damp = [], []
         for i in range(1, len(poses)):
             jac = self._site_jacobian(knots[i])
@@ -1124,7 +1224,7 @@ class IiwaBackend:
           :meth:`_damping_matrix`). The last term of ``q_ref`` lets the joint reference float
           with the probe along the skin normal ``n`` (``e_n = <n, x - x_ref>`` less the tip
           lift, ``x_ref`` the face centre on the path, clipped to ``[-FLOAT_DOWN,
-          FLOAT_UP]``): the stiff joint servo holds the tangents and the orientation, the
+          FLOAT_UP]``, ``FLOAT_UP_FACE`` with the face model): the stiff joint servo holds the tangents and the orientation, the
           normal is force controlled (hybrid position/force control), so the contact force
           does not depend on the height field's 0.1 mm facets; ``n``, ``J^+ n`` and ``D``
           are those of the segment's end knot;
@@ -1144,6 +1244,7 @@ class IiwaBackend:
         n_settle = int(round(self.settle_time / dt / every)) * every
         n_extra = int(round(self.max_settle_time / dt / every)) * every
         slopes = np.diff(path.q, axis=0) / np.diff(path.s)[:, None]  # dq/ds per segment
+        up = FLOAT_UP_FACE if self.options.probe_contact == "face" else FLOAT_UP
         end_frame = path.frames[-1] / np.sqrt(path.frames[-1] @ path.frames[-1])
         quat = np.empty(4)
         site_pos = d.site_xpos[ctrl.site]
@@ -1170,7 +1271,7 @@ class IiwaBackend:
                 i, u, p, frame_quat = path.reference(s, self.fast, quat)
                 ctrl.set_reference_fast(p, frame_quat, quat)
                 lift = path.lifts[i] + u * (path.lifts[i + 1] - path.lifts[i])
-                e_n = min(max(float(path.normals[i] @ (site_pos - p)) - lift, -FLOAT_DOWN), FLOAT_UP)
+                e_n = min(max(float(path.normals[i] @ (site_pos - p)) - lift, -FLOAT_DOWN), up)
                 slope = slopes[i]
                 ctrl.set_joint_reference(
                     path.q[i] + u * (path.q[i + 1] - path.q[i]) + e_n * path.dq_n[i],
@@ -1181,7 +1282,7 @@ class IiwaBackend:
                     ctrl.set_reference_fast(path.positions[-1], end_frame, path.quats[-1])
                 elif k >= n_move + n_settle and self._probe_still():
                     break
-                e_n = min(max(float(path.normals[-1] @ (site_pos - path.positions[-1])) - path.lifts[-1], -FLOAT_DOWN), FLOAT_UP)
+                e_n = min(max(float(path.normals[-1] @ (site_pos - path.positions[-1])) - path.lifts[-1], -FLOAT_DOWN), up)
                 ctrl.set_joint_reference(path.q[-1] + e_n * path.dq_n[-1])
             if due:
                 if k == 0 and due[0] == 0:
@@ -1357,7 +1458,10 @@ class IiwaBackend:
 
     def _result(self, commanded: ProbePose, status: str, res: IKResult, lost: float) -> MoveResult:
         mujoco.mj_forward(self.model, self.data)  # site pose, contacts and sensors of the final qpos
-        achieved = self.ctrl.site_pose()
+        site = self.ctrl.site_pose()
+        achieved = site
+        if self.options.probe_contact == "face":  # the coupling point: the beam's entry into the skin
+            achieved = site.with_position(self._beam_entry(site.position, site.z_axis))
         dp = achieved.position - commanded.position
         n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))
         normal = float(dp @ n)
@@ -1392,6 +1496,8 @@ class IiwaBackend:
             "compression_depth_mm": self.tissue.layer_depth * 1e3,
             "contact_lost": uncoupled,
             "tilt_to_normal_deg": tilt,
+            "face_height_mm": float(site.position[2] - self.fast.height(float(site.position[0]), float(site.position[1])))
+            * float(self.fast.normal(float(site.position[0]), float(site.position[1]))[2]) * 1e3,
             "cost": float(sum(terms.values())),
             "cost_terms": terms,
         }

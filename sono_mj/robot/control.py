@@ -58,6 +58,25 @@ class FastSurface:
             (1 - fu) * ((1 - fv) * h[i, j] + fv * h[i, j + 1]) + fu * ((1 - fv) * h[i + 1, j] + fv * h[i + 1, j + 1])
         )
 
+    def heights(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``height`` at arrays of points (the same bilinear formula, vectorised)."""
+        u = np.clip((np.asarray(x, dtype=float) - self.x0) / self.dx, 0.0, self.nx - 1.0)
+        v = np.clip((np.asarray(y, dtype=float) - self.y0) / self.dy, 0.0, self.ny - 1.0)
+        i, j = np.minimum(u.astype(int), self.nx - 2), np.minimum(v.astype(int), self.ny - 2)
+        fu, fv = u - i, v - j
+        h = self.h
+        return (1 - fu) * ((1 - fv) * h[i, j] + fv * h[i, j + 1]) + fu * ((1 - fv) * h[i + 1, j] + fv * h[i + 1, j + 1])
+
+    def clearance(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """Distance (m) of spheres of ``radius`` centred at ``points`` (k, 3) from the skin, along
+        each point's local skin normal (``(z - height) n_z - radius``; negative: penetration)."""
+        x, y = points[:, 0], points[:, 1]
+        hx, hy = 0.5 * self.dx, 0.5 * self.dy
+        h = self.heights(np.concatenate([x, x + hx, x - hx, x, x]), np.concatenate([y, y, y, y + hy, y - hy])).reshape(5, -1)
+        gx = (h[1] - h[2]) / (2 * hx)
+        gy = (h[3] - h[4]) / (2 * hy)
+        return (points[:, 2] - h[0]) / np.sqrt(1.0 + gx * gx + gy * gy) - radius
+
     def normal(self, x: float, y: float) -> np.ndarray:
         hx, hy = 0.5 * self.dx, 0.5 * self.dy
         gx = (self.height(x + hx, y) - self.height(x - hx, y)) / (2 * hx)

@@ -127,11 +127,11 @@ class SceneOptions:
             ``contact_solimp``; ``"face"`` the curved face (:func:`face_contact_spheres`) with
             the soft, tissue-like contact ``face_solref`` / ``face_solimp`` (docs/robot.md).
         face_solref, face_solimp: MuJoCo solref / solimp of the face-skin contact
-            (``probe_contact="face"``); the defaults give about ``face_sink_per_newton`` of
-            penetration per newton of press.
-        face_sink_per_newton: penetration (m/N) of the face into the skin per newton of normal
-            force under ``face_solref`` / ``face_solimp`` (measured, docs/robot.md); the backend
-            aims the face centre this much per newton below the skin so servo and contact agree.
+            (``probe_contact="face"``).
+        face_sink_per_newton: penetration (m/N) of one face sphere into the skin per newton it
+            carries under ``face_solref`` / ``face_solimp`` (measured: 0.6 mm at 5 N on one sphere,
+            0.2 mm with three sharing it upright; docs/robot.md); the backend aims the face centre
+            that far below first touch so servo and contact agree.
     """
 
     timestep: float = 0.002
@@ -156,7 +156,7 @@ class SceneOptions:
     probe_contact: str = "tip"
     face_solref: tuple[float, float] = (0.03, 1.0)
     face_solimp: tuple[float, float, float, float, float] = (0.5, 0.7, 0.002, 0.5, 2.0)
-    face_sink_per_newton: float = 4e-5
+    face_sink_per_newton: float = 1.2e-4
 
 
 #: Clearance (m) of the body's highest point below the skin patch's lowest sample: the body never
