@@ -19,10 +19,10 @@
 
   Contact models (sono_mj.robot.scene.SceneOptions.probe_contact; docs/robot.md, "Probe
   contact models"): "tip" (default, below) or "face": the scene then switches the tip off
-  (contype 0) and adds 21 spheres "probe_face_contact<k>" to this body, r 0.003, whose
+  (contype 0) and adds 21 spheres "probe_face_contact<k>" to this body, r 0.002, whose
   surfaces touch the face's arc from inside at 7 angles over +-35 deg, in rows at
-  x = -8, 0, +8 mm (sono_mj.robot.scene.face_contact_spheres), against a soft contact
-  (solref 30 ms / 1, solimp 0.5-0.7: 0.6 mm of penetration at 5 N on one sphere, 0.2 mm
+  x = -9, 0, +9 mm (sono_mj.robot.scene.face_contact_spheres), against a soft contact
+  (solref 30 ms / 1, solimp 0.5-0.7: 0.62 mm of penetration at 5 N on one sphere, 0.21 mm
   upright where three share it) with the same gel friction (mu = 0.1). The face then rests
   where its arc puts it (rolled 30 deg in plane, its centre 6.7 mm above the skin); the
   backend aims so that the central beam enters the skin at the commanded point (the image's

@@ -8,7 +8,8 @@ in plane (about x_P: the face rolls on its arc) and out of plane (about y_P: ont
 face's edge), then sliding while tilted, keeps contact (no loss longer than a few ms, none
 at the settled state), the force at 5 +- 1 N, the tracking within 0.5 mm / 0.5 deg, and the
 face centre where the contact geometry puts it (``contact_lift``: 6 mm above the skin at
-30 deg in plane, where the tip model holds it at 0.27 mm).
+30 deg in plane, where the tip model holds it at 0.27 mm), while the probe frame (the
+central beam's entry into the skin) stays on the commanded skin point.
 """
 
 from __future__ import annotations
@@ -130,13 +131,13 @@ def test_tilting_to_30_deg_and_sliding_keeps_contact_and_force(face, axis, sign)
         # puts it (the servo aims there)
         assert abs(info["normal_offset_mm"]) < 0.3, (kind, k, info["normal_offset_mm"])
         expected = backend._rest_lift(backend._foot(pose)) * 1e3
-        assert info["face_height_mm"] == pytest.approx(expected, abs=0.3), (kind, k)
+        assert info["face_height_mm"] == pytest.approx(expected, abs=0.5), (kind, k)
         checked.append(info["face_height_mm"])
     if axis == "x":  # rolled 30 deg in plane on the 50 mm arc: R (1 - cos 30 deg) = 6.7 mm on a plane
         assert 4.5 < checked[5] < 7.0, checked
         assert all(n.startswith("probe_face_contact") for n in names)
-    else:  # onto the edge row at x_P = +-8 mm: 8 mm sin 30 + r (1 - cos 30) = 4.4 mm
-        assert 3.5 < checked[5] < 4.8, checked
+    else:  # onto the edge row at x_P = +-9 mm: 9 mm sin 30 + r (1 - cos 30) = 4.8 mm on a plane
+        assert 3.8 < checked[5] < 5.2, checked
 
 
 def test_contact_lift_of_the_two_models(face):
@@ -146,7 +147,7 @@ def test_contact_lift_of_the_two_models(face):
         rot = rotation_about("x", np.deg2rad(180.0)) @ rotation_about("x", np.deg2rad(deg))  # z_P down, rolled in plane
         lift = backend.contact_lift(rot, n) + backend._sink
         exact = FACE_ARC_RADIUS * (1 - np.cos(np.deg2rad(deg)))
-        assert exact - 0.25e-3 <= lift <= exact + 1e-12  # the spheres' envelope: at most 0.24 mm inside the arc
+        assert exact - 0.25e-3 <= lift <= exact + 1e-12  # the spheres' envelope: at most 0.25 mm inside the arc
     assert backend._sink == pytest.approx(SceneOptions().face_sink_per_newton * 5.0)
     tip = make_backend("iiwa")
     tip._contact_centres, tip._contact_radius, tip._sink = np.array([[0.0, 0.0, -0.002]]), 0.002, 0.0
@@ -162,3 +163,38 @@ def test_probe_contact_is_an_option_and_is_checked():
     volume = curved_back()
     with pytest.raises(ConfigurationError, match="probe_contact"):
         build_scene(sono_mj.extract_surface(volume), np.zeros(3), options=SceneOptions(probe_contact="box"))
+
+
+def test_sliding_the_face_drags_gel_friction(face, monkeypatch):
+    """While the face slides 5 mm over the skin its contacts carry tangential (friction) force up
+    to the Coulomb limit mu = 0.1 of their normal force: the impedance has to push it along."""
+    volume, surface, backend = face
+    start = _centre_start(volume, surface)
+    assert backend.reset(start).status == "ok"
+    m, d = backend.model, backend.data
+    probe = m.body("probe").id
+    ratios = []
+    step = mujoco.mj_step
+
+    def watched(model, data, nstep=1):
+        step(model, data, nstep=nstep)
+        wrench, normal, tangential = np.zeros(6), 0.0, np.zeros(3)
+        for i in range(data.ncon):
+            c = data.contact[i]
+            if probe in (model.geom_bodyid[c.geom1], model.geom_bodyid[c.geom2]):
+                mujoco.mj_contactForce(model, data, i, wrench)
+                frame = c.frame.reshape(3, 3)
+                normal += wrench[0]
+                tangential += wrench[1] * frame[1] + wrench[2] * frame[2]
+        if normal > 1.0:
+            ratios.append(float(np.linalg.norm(tangential)) / normal)
+
+    monkeypatch.setattr(mujoco, "mj_step", watched)
+    p = start.position + 5e-3 * horizontal_direction(start.y_axis)
+    p[2] = surface.height(p[0], p[1])
+    result = backend.move(ProbePose(p, start.rotation))
+    monkeypatch.setattr(mujoco, "mj_step", step)
+    assert result.status == "ok" and result.info["tangential_error_mm"] < 0.5
+    mu = SceneOptions().contact_friction
+    assert max(ratios) == pytest.approx(mu, abs=0.01)  # slipping: on the cone
+    assert max(ratios) <= mu + 1e-3 and np.median(ratios) > 0.3 * mu

@@ -865,8 +865,8 @@ class IiwaBackend:
         when the face centre sits ``r - min_k <R c_k, n>`` above it; less the contact's nominal
         sink (``face_sink_per_newton`` x press, face model). The tip (one sphere, ``c = -r z_P``):
         ``r (1 + <z_P, n>)``, 0.27 mm at 30 deg; the face: ``R (1 - cos beta)`` rolled in-plane on
-        the arc (6.7 mm at 30 deg; up to 0.24 mm less between two spheres' angles), the edge row's
-        ``8 mm sin beta + r (1 - cos beta)`` tilted out of plane (4.4 mm at 30 deg), less the sink.
+        the arc (6.7 mm at 30 deg; up to 0.25 mm less between two spheres' angles), the edge row's
+        ``9 mm sin beta + r (1 - cos beta)`` tilted out of plane (4.8 mm at 30 deg), less the sink.
         """
         heights = self._contact_centres @ (np.asarray(rotation).T @ normal)
         return self._contact_radius - float(heights.min()) - self._sink
@@ -937,22 +937,30 @@ class IiwaBackend:
         (:meth:`_rest_lift`) has its beam enter the skin at the commanded point (the coupling
         point, where the image and the task's errors are defined): the face rolled on its arc
         rides up to ~6 mm above the skin, so its centre sits that far back along ``-z_P``
-        (fixed-point steps, the full miss first, then half of it: where the skin under the rolled
-        face is curved the rest height changes with the foot fast enough for full steps to
-        oscillate; until the beam misses the commanded point by < 0.05 mm, at most 12 steps,
+        (from the tangent plane's answer, fixed-point steps by the miss, halved after a step that
+        made it worse: where the skin under the rolled face is curved the rest height changes
+        with the foot fast enough for full steps to oscillate; until the beam misses the commanded point by < 0.05 mm, at most 12 steps,
         the best foot kept)."""
         if self.options.probe_contact != "face":
             return commanded
-        foot, best, best_miss = commanded, commanded, np.inf
-        for k in range(12):
+        # first guess on the tangent plane: the face centre h above it, h / |<z_P, n>| back along the beam
+        n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))
+        h = self.contact_lift(commanded.rotation, n)
+        p = commanded.position - h / max(-float(commanded.z_axis @ n), 0.2) * commanded.z_axis - h * n
+        p[2] = self.fast.height(float(p[0]), float(p[1]))
+        foot = commanded.with_position(p)
+        best, best_miss, best_vec, gain = foot, np.inf, np.zeros(3), 1.0
+        for _ in range(12):
             centre = self._ik_target(foot).position
             miss = commanded.position - self._beam_entry(centre, commanded.z_axis)
             size = float(miss @ miss)
             if size < best_miss:
-                best, best_miss = foot, size
-            if size < 2.5e-9:
+                best, best_miss, best_vec = foot, size, miss
+            else:  # the step overshot: halve the gain, step again from the best foot
+                gain *= 0.5
+            if best_miss < 2.5e-9:
                 break
-            p = foot.position + (1.0 if k == 0 else 0.5) * miss
+            p = best.position + gain * best_vec
             p[2] = self.fast.height(float(p[0]), float(p[1]))
             foot = commanded.with_position(p)
         return best

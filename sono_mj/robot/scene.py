@@ -69,7 +69,7 @@ FACE_CENTRE_Z = 0.160
 FACE_ARC_RADIUS, FACE_ARC_HALF_DEG = 0.050, 35.0
 #: Contact spheres: radius (m), count along the arc, positions across it (x_P, m: the face is
 #: 22 mm thick, the outer rows' spheres reach its edges at +-11 mm).
-FACE_SPHERE_RADIUS, FACE_ARC_SPHERES, FACE_ROWS_X = 0.003, 7, (-0.008, 0.0, 0.008)
+FACE_SPHERE_RADIUS, FACE_ARC_SPHERES, FACE_ROWS_X = 0.002, 7, (-0.009, 0.0, 0.009)
 
 
 def face_contact_spheres() -> np.ndarray:
@@ -81,7 +81,7 @@ def face_contact_spheres() -> np.ndarray:
     (its surface reaches the arc there and nowhere outside it). ``FACE_ARC_SPHERES`` angles evenly
     over ``+-FACE_ARC_HALF_DEG``, one row at each ``FACE_ROWS_X``: between two angles
     ``dphi`` apart the envelope lies at most ``(R - r)(1 - cos(dphi / 2))`` inside the arc
-    (0.24 mm for 7 spheres over 70 deg), so rolling the face on the skin lifts its centre
+    (0.25 mm for 7 spheres over 70 deg), so rolling the face on the skin lifts its centre
     up to that much less than the exact arc would (exact at the spheres' angles).
     """
     big, r = FACE_ARC_RADIUS, FACE_SPHERE_RADIUS
