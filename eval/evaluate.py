@@ -448,6 +448,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-baselines", action="store_true", help="only the checkpoints (no random/expert rows)")
     parser.add_argument("--setting", default="intra", choices=("intra", "inter"))
     parser.add_argument("--robot", default="none", choices=("none", "iiwa", "iiwa-kinematic"))
+    parser.add_argument("--robot-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="an option of the robot backend (repeatable; VALUE read as JSON, else a string), "
+                        "e.g. --robot-option probe_contact=face")
     parser.add_argument("--seed", type=int, default=0, help="seed of the start poses")
     parser.add_argument("--cases-per-volume", type=int, default=3)
     parser.add_argument("--max-volumes", type=int, default=None, help="use only the first N test volumes (quick runs)")
@@ -466,6 +469,21 @@ def build_parser() -> argparse.ArgumentParser:
                         help="only combine earlier outputs (directories or table.json files, e.g. the intra and "
                         "inter evaluations) into one table in the paper's layout under --out")
     return parser
+
+
+def parse_key_values(items: Sequence[str], flag: str) -> dict[str, Any]:
+    """``["probe_contact=face", "move_time=0.3"]`` -> ``{"probe_contact": "face", "move_time": 0.3}``:
+    each value is read as JSON (numbers, true/false, lists) and otherwise kept as a string."""
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise SystemExit(f"{flag} {item!r}: expected KEY=VALUE")
+        try:
+            options[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key.strip()] = value
+    return options
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -498,6 +516,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     env_kwargs: dict[str, Any] = {"image_shape": tuple(args.image_size)} if args.image_size else {}
     if args.confidence:
         env_kwargs["confidence"] = True
+    if args.robot_option:
+        env_kwargs["robot_options"] = parse_key_values(args.robot_option, "--robot-option")
     evaluation = evaluate(
         policies,
         setting=args.setting,

@@ -453,3 +453,30 @@ def test_confidence_change_is_reported_when_computed(volumes):
     assert math.isfinite(c["mean"]) and c["std"] == 0.0
     assert result.rows[0].cases[0].mean_confidence_change is not None
     assert "Mean confidence change Δc per step" in markdown_table(result)
+
+
+def test_robot_options_reach_the_backend_and_an_unknown_one_is_named(volumes, tmp_path, monkeypatch):
+    """``--robot-option probe_contact=face`` builds the evaluation's iiwa with the face
+    contact (values read as JSON); an option the backend does not take is refused by name."""
+    import eval.evaluate as ev
+    from sono_mj.exceptions import ConfigurationError
+
+    assert ev.parse_key_values(["probe_contact=face", "move_time=0.3", "check_reachability=false"], "--robot-option") == {
+        "probe_contact": "face", "move_time": 0.3, "check_reachability": False}
+    with pytest.raises(SystemExit, match="expected KEY=VALUE"):
+        ev.parse_key_values(["probe_contact"], "--robot-option")
+    built = []
+    real = ev.make_env
+
+    def make(setting, robot, vols, voxel_mm, max_steps, **kw):
+        env = real(setting, robot, volumes, voxel_mm, max_steps, **kw)
+        built.append(env.unwrapped.backend)
+        return env
+
+    monkeypatch.setattr(ev, "make_env", make)
+    args = ["--policy", "expert", "--robot", "iiwa", "--cases-per-volume", "1", "--max-volumes", "1", "--max-steps", "2",
+            "--out", str(tmp_path), "--no-progress"]
+    assert ev.main(args + ["--robot-option", "probe_contact=face"]) == 0
+    assert built[-1].probe_contact == "face"
+    with pytest.raises(ConfigurationError, match="robot='iiwa' has no option 'probe_contakt'"):
+        ev.main(args + ["--robot-option", "probe_contakt=face"])

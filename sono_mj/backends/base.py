@@ -68,17 +68,31 @@ class PoseBackend(Protocol):
         """Release simulator resources."""
 
 
+def _check_options(cls: type, robot: str, options: dict[str, Any]) -> None:
+    """An option the backend does not take is an error naming it and the ones it takes
+    (rather than a ``TypeError`` from deep inside the constructor)."""
+    import inspect
+
+    accepted = [name for name in inspect.signature(cls.__init__).parameters if name != "self"]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ConfigurationError(f"robot={robot!r} has no option {', '.join(map(repr, unknown))}; "
+                                 f"its options: {', '.join(accepted) or 'none'}")
+
+
 def make_backend(robot: str, **options: Any) -> PoseBackend:
     """Backend by name: ``"none"`` (exact, the paper's simulator) or ``"iiwa"``."""
     if robot == "none":
         from sono_mj.backends.kinematic import ExactBackend
 
+        _check_options(ExactBackend, robot, options)
         return ExactBackend(**options)
     if robot in ("iiwa", "iiwa-kinematic"):
         try:
             from sono_mj.backends.iiwa import IiwaBackend
         except ImportError as err:
             raise ConfigurationError(f"robot='iiwa' is not available: {err}") from None
+        _check_options(IiwaBackend, robot, options)
         if robot == "iiwa-kinematic":
             options.setdefault("dynamics", False)
         return IiwaBackend(**options)
