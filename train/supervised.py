@@ -115,11 +115,15 @@ TURNS = (ACTION_NAMES.index("+rz"), ACTION_NAMES.index("-rz"))
 
 
 def turn_round_labels(data: dict[str, np.ndarray], threshold_deg: float) -> np.ndarray:
-    """The expert's actions, except that where the probe is turned round by more than
+    """The expert's actions, except that where the probe is turned by more than
     ``threshold_deg`` from the goal's heading and the expert turns, the label is ``+rz``
-    whichever way is shorter: turned round, the shorter way hinges on a few degrees that the
-    images hardly show, so the plain labels flip from state to state and an imitator turns
-    back and forth; one fixed sense costs at most ``2 * (180 - threshold_deg)`` degrees more."""
+    whichever way is shorter. A prone back is nearly mirror-symmetric: a view at heading
+    ``+h`` and its mirror image at ``-h`` show the same image while the shorter turns go
+    opposite ways, so the plain labels contradict each other and an imitator turns back and
+    forth until the convergence rule ends the episode. One fixed sense costs at most
+    ``2 * (180 - threshold_deg)`` degrees more turning. 150 deg covers the turned-round views
+    only; 90 deg the transverse ones as well (docs/training.md, "One sense for the far
+    turns": 44 % -> 74 % of the intra-patient test cases)."""
     labels = data["expert"].copy()
     if threshold_deg > 0:
         turned = (np.abs(data["heading_deg"]) > threshold_deg) & np.isin(labels, TURNS)
@@ -303,7 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="drop the action codes of this fraction of the training states (train.augment.drop_action_codes)")
     parser.add_argument("--coord-conv", action="store_true", help="two input channels with each pixel's row and column (train/sononet.py)")
     parser.add_argument("--turn-round-deg", type=float, default=0.0,
-                        help="label +rz where the probe is turned more than this from the goal's heading and the expert turns (0: off)")
+                        help="label +rz where the probe is turned more than this from the goal's heading and the expert turns "
+                        "(0: off; 90 is the best measured)")
     parser.add_argument("--aux-pose", type=float, default=0.0, metavar="W",
                         help="weight of the auxiliary goal-in-probe-frame regression (train/aux.py; 0: off)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
