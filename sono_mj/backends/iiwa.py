@@ -100,7 +100,7 @@ from sono_mj.robot.control import expmap as _expmap
 from sono_mj.robot.ik import IKResult, ProbeIK
 from sono_mj.robot.kinematics import DH_D, JOINT_NAMES, JOINT_SPEEDS, SHOULDER_TO_WRIST
 from sono_mj.robot.reconfigure import joint7_room, joint_margin, linear_path, wrist_seeds
-from sono_mj.robot.scene import PROBE_CONTACTS, SceneOptions, build_scene, default_base_pose
+from sono_mj.robot.scene import SceneOptions, build_scene, default_base_pose
 
 if TYPE_CHECKING:
     from sono_mj.surface import SurfaceMap
@@ -316,9 +316,7 @@ class IiwaBackend:
         self.options = scene_options or SceneOptions()
         if press_force is not None:
             self.options = replace(self.options, press_force=self._check_force(press_force))
-        if probe_contact is not None:
-            if probe_contact not in PROBE_CONTACTS:
-                raise ConfigurationError(f"probe_contact must be one of {PROBE_CONTACTS}, got {probe_contact!r}")
+        if probe_contact is not None:  # SceneOptions checks the value
             self.options = replace(self.options, probe_contact=probe_contact)
         self.tissue = tissue or TissueModel()
         if not (force_limit > 0 and 0 < tilt_limit_deg < 180):
@@ -871,7 +869,7 @@ class IiwaBackend:
         heights = self._contact_centres @ (np.asarray(rotation).T @ normal)
         return self._contact_radius - float(heights.min()) - self._sink
 
-    def _rest_lift(self, pose: ProbePose) -> float:
+    def _rest_lift(self, pose: ProbePose, n: np.ndarray | None = None) -> float:
         """Height (m) along the skin normal ``n`` at ``pose.position`` (a skin point) at which the face
         centre rests on the skin with the probe turned as ``pose``.
 
@@ -879,9 +877,10 @@ class IiwaBackend:
         spans the back's curvature, the spine's groove): the face centre at ``p + lam n`` puts the
         spheres at ``p + lam n + R c_k``; ``lam`` (three Newton steps) makes the smallest sphere
         clearance (:meth:`FastSurface.clearance`) equal to minus the contact's nominal sink.
+        ``n``: the skin normal there when the caller has it (None: evaluated here).
         """
-        x, y = float(pose.position[0]), float(pose.position[1])
-        n = self.fast.normal(x, y)
+        if n is None:
+            n = self.fast.normal(float(pose.position[0]), float(pose.position[1]))
         if self.options.probe_contact != "face":
             return self.contact_lift(pose.rotation, n)
         key = (pose.position.tobytes(), pose.rotation.tobytes(), self._sink)
@@ -917,7 +916,7 @@ class IiwaBackend:
         """Where the face centre rests when the probe's contact touches the skin at ``pose``'s skin
         point (:meth:`_rest_lift` along the skin normal there)."""
         n = self.fast.normal(float(pose.position[0]), float(pose.position[1]))
-        lift = self._rest_lift(pose)
+        lift = self._rest_lift(pose, n)
         return pose.with_position(pose.position + lift * n) if lift != 0 else pose
 
     def _beam_entry(self, centre: np.ndarray, z_axis: np.ndarray) -> np.ndarray:
@@ -1171,7 +1170,7 @@ class IiwaBackend:
                 f = -f
             frames.append(f)
             normals.append(frame[:, 2])
-            lifts.append(self._rest_lift(pose))
+            lifts.append(self._rest_lift(pose, frame[:, 2]))
         dq_n, damp = [], []
         for i in range(1, len(poses)):
             jac = self._site_jacobian(knots[i])

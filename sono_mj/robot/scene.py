@@ -158,6 +158,10 @@ class SceneOptions:
     face_solimp: tuple[float, float, float, float, float] = (0.5, 0.7, 0.002, 0.5, 2.0)
     face_sink_per_newton: float = 1.2e-4
 
+    def __post_init__(self) -> None:
+        if self.probe_contact not in PROBE_CONTACTS:
+            raise ConfigurationError(f"probe_contact must be one of {PROBE_CONTACTS}, got {self.probe_contact!r}")
+
 
 #: Clearance (m) of the body's highest point below the skin patch's lowest sample: the body never
 #: reaches above the height field, so the probe touches the volume's skin only.
@@ -230,8 +234,6 @@ def build_scene(
     opt = options or SceneOptions()
     if opt.hfield_resolution <= 0:
         raise ConfigurationError(f"hfield_resolution must be positive (m), got {opt.hfield_resolution}")
-    if opt.probe_contact not in PROBE_CONTACTS:
-        raise ConfigurationError(f"probe_contact must be one of {PROBE_CONTACTS}, got {opt.probe_contact!r}")
     if not opt.contact_friction >= 0:
         raise ConfigurationError(f"contact_friction must be >= 0, got {opt.contact_friction}")
     spec = mujoco.MjSpec.from_file(str(IIWA_XML))
