@@ -250,11 +250,12 @@ class ProbeNavEnv(gym.Env):
         self.backend.close()
 
     # -- helpers ----------------------------------------------------------------------
-    def expert_action(self) -> int:
-        """The oracle that knows the goal: argmax of the one-step delta_d + delta_theta."""
+    def expert_action(self, turn_round_deg: float = 0.0) -> int:
+        """The oracle that knows the goal: argmax of the one-step delta_d + delta_theta
+        (``turn_round_deg > 0``: far turns in one sense, :func:`sono_mj.task.turn_round`)."""
         if self.task is None:
             raise ConfigurationError("call reset() before expert_action()")
-        return self.task.expert_action()
+        return self.task.expert_action(turn_round_deg)
 
     def expert_scores(self) -> np.ndarray:
         """The expert's one-step score of every action (see

@@ -30,12 +30,20 @@ class Policy(Protocol):
 
 
 class ExpertPolicy:
-    """The oracle: argmax over actions of the one-step ``delta d + delta theta``."""
+    """The oracle: argmax over actions of the one-step ``delta d + delta theta``;
+    ``turn_round_deg > 0`` turns far from the goal's heading in one sense
+    (:func:`sono_mj.task.turn_round`, the labels an image-only agent can follow)."""
+
+    def __init__(self, turn_round_deg: float = 0.0) -> None:
+        self.turn_round_deg = float(turn_round_deg)
 
     def __call__(self, obs: np.ndarray, env: Any) -> np.ndarray:
+        # without the rule the call stays ``expert_action()``: other environments (a toy
+        # task, a user's) need not know it
+        args = (self.turn_round_deg,) if self.turn_round_deg > 0 else ()
         if _is_vector(env):
-            return np.asarray(env.call("expert_action"), dtype=np.int64)
-        return np.asarray(env.unwrapped.expert_action(), dtype=np.int64)
+            return np.asarray(env.call("expert_action", *args), dtype=np.int64)
+        return np.asarray(env.unwrapped.expert_action(*args), dtype=np.int64)
 
 
 class RandomPolicy:

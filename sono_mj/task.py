@@ -66,6 +66,36 @@ if TYPE_CHECKING:
 ACTION_NAMES = ("+x'", "-x'", "+y'", "-y'", "+rx", "-rx", "+ry", "-ry", "+rz", "-rz")
 NUM_ACTIONS = len(ACTION_NAMES)
 
+#: The turns about the probe axis, ``+rz`` first.
+TURNS = (ACTION_NAMES.index("+rz"), ACTION_NAMES.index("-rz"))
+
+
+def heading_deg(probe: np.ndarray, goal: np.ndarray) -> float:
+    """Signed angle (deg, (-180, 180]) about world z from the goal's array axis y_P to the
+    probe's (rotation matrices ``probe``, ``goal``), both projected on the horizontal
+    plane: 0 = the goal's heading, 180 = the same plane seen from the other end, +-90 = a
+    transverse view."""
+    a, b = probe[:2, 1], goal[:2, 1]
+    return float(np.degrees(np.arctan2(b[0] * a[1] - b[1] * a[0], b @ a)))
+
+
+def turn_round(actions: np.ndarray, headings_deg: np.ndarray, threshold_deg: float) -> np.ndarray:
+    """The expert's ``actions`` with one sense for the far turns: where the probe is turned
+    by more than ``threshold_deg`` from the goal's heading and the expert turns about the
+    probe axis, ``+rz`` whichever way is shorter (``threshold_deg <= 0``: unchanged).
+
+    A prone back is nearly mirror-symmetric: the view at heading ``+h`` and its mirror image
+    at ``-h`` look the same while the shorter turns go opposite ways, so an image-only agent
+    taught the shorter turn gets contradicting labels and turns back and forth until the
+    convergence rule ends the episode. One fixed sense costs at most
+    ``2 * (180 - threshold_deg)`` degrees more turning; the expert that follows it still
+    reaches every intra-patient test goal (docs/training.md, "One sense for the far turns")."""
+    actions = np.array(actions, copy=True)
+    if threshold_deg > 0:
+        turned = (np.abs(np.asarray(headings_deg)) > threshold_deg) & np.isin(actions, TURNS)
+        actions[turned] = TURNS[0]
+    return actions
+
 #: Events reported in ``info["event"]``.
 EVENTS = ("move", "tilt_limit", "out_of_patient", "goal", "robot_failure", "step_size_zero", "max_steps")
 
@@ -273,10 +303,17 @@ class NavigationTask:
                 scores[action] = sum(self.pose_improvement(self.commanded, proposal.commanded))  # type: ignore[arg-type]
         return scores
 
-    def expert_action(self) -> int:
+    def heading_deg(self) -> float:
+        """:func:`heading_deg` of the commanded pose (the one the expert's scores start from)."""
+        return heading_deg(self.commanded.matrix[:3, :3], self.goal.matrix[:3, :3])  # type: ignore[union-attr]
+
+    def expert_action(self, turn_round_deg: float = 0.0) -> int:
         """The paper's expert: the argmax of :meth:`action_scores`; ties go to the lowest
-        index."""
-        return int(np.argmax(self.action_scores()))
+        index. ``turn_round_deg > 0``: far turns in one sense (:func:`turn_round`)."""
+        action = int(np.argmax(self.action_scores()))
+        if turn_round_deg > 0 and action in TURNS:
+            action = int(turn_round(np.array([action]), np.array([self.heading_deg()]), turn_round_deg)[0])
+        return action
 
     def is_success(self, pose: ProbePose) -> bool:
         d, t = self.errors(pose)

@@ -165,7 +165,7 @@ class ExperienceActor:
             net.load_state_dict(weights["state_dict"])
             self.policy = GreedyQPolicy(net.eval(), torch.device("cpu"))
         if mode == "expert" and self.expert is None:
-            self.expert = ExpertPolicy()
+            self.expert = ExpertPolicy(self.cfg.turn_round_deg)
         finished: list[dict[str, Any]] = []
         for _ in range(int(steps)):
             if mode == "expert":

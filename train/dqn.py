@@ -56,6 +56,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, Vecto
 
 from sono_mj.backends import use_headless_gl
 from sono_mj.exceptions import ConfigurationError
+from sono_mj.policies import ExpertPolicy
 from sono_mj.seeding import derived_seed
 from train.checkpoint import (atomic_torch_save, atomic_write_bytes, latest_checkpoint, load_checkpoint, load_trained_network, rng_state,
                               save_checkpoint, set_rng_state)
@@ -128,6 +129,8 @@ class Config:
     pretrain_lr: float = _arg(1e-2, "pre-training learning rate")
     init_network: str | None = _arg(None, "start the Q-network from this trained network (a run directory or q_network.pt of "
                                     "train.supervised or train.dqn, e.g. an imitator); its architecture must match", type=str)
+    turn_round_deg: float = _arg(0.0, "the expert of the demonstrations and labels turns +rz wherever the probe is turned more than "
+                                 "this from the goal's heading (sono_mj.task.turn_round; train.supervised --turn-round-deg; 0: the paper's expert)")
     margin: float = _arg(0.8, "DQfD large-margin l(a_E, a) for a != a_E")
     margin_weight: float = _arg(1.0, "weight of the large-margin term in pre-training")
     # -- learning from fewer samples (all off in the paper preset; docs/training.md measures each)
@@ -543,7 +546,7 @@ def collect_step(rollout: Rollout, act_rng: np.random.Generator, cfg: Config, ep
             actions = np.where(noise, act_rng.integers(0, num_actions, size=len(labels)), labels)
     else:
         actions = epsilon_greedy(policy, rollout.obs, epsilon, act_rng, num_actions)
-        labels = np.asarray(envs.call("expert_action"), dtype=np.int64) if cfg.expert_labels else None
+        labels = ExpertPolicy(cfg.turn_round_deg)(rollout.obs, envs) if cfg.expert_labels else None
     _, finished = rollout.step(actions, labels)
     return envs.num_envs, finished
 
@@ -801,9 +804,7 @@ def train(cfg: Config) -> dict[str, Any]:
     with _StopFlag() as stop:
         # -- line 1: demonstrations of the expert fill the replay memory
         if c["phase"] == "demos":
-            from sono_mj.policies import ExpertPolicy
-
-            expert = ExpertPolicy()
+            expert = ExpertPolicy(cfg.turn_round_deg)
             bar = _progress(cfg.pretrain_demos, c["demo_steps"], "demonstrations", cfg.progress)
             while c["demo_steps"] < cfg.pretrain_demos and not stop.requested:
                 n, finished = collect(rollout, act_rng, cfg, expert=expert)
