@@ -334,3 +334,30 @@ def test_init_network_starts_the_run_from_the_given_weights(tmp_path: Path) -> N
         main([*args, "--run-dir", str(tmp_path / "other"), "--width", "0.5", "--coord-conv", "--init-network", str(tmp_path / "imitator.pt")])
     with pytest.raises(ConfigurationError, match=r"imitator\.pt.*coord_conv"):
         main([*args, "--run-dir", str(tmp_path / "plain"), "--init-network", str(tmp_path / "imitator.pt")])
+
+
+def test_compression_augmentation_matches_the_images_of_a_pressing_probe() -> None:
+    """``compress_rows`` on an undeformed image against the image the probe forms with
+    the tissue compressed (``sono_mj.imaging.sample_image`` with the compression's depth
+    map, an independent resampling of the volume): close, and far closer than no
+    compression; ``compression_mm = 0`` leaves the augmentation's random stream as it was."""
+    from sono_mj.compression import depth_map
+    from sono_mj.imaging import LinearProbe, sample_image
+    from sono_mj.phantom import phantom_volumes
+    from train.augment import compress_rows
+
+    volume = phantom_volumes(1, voxel_mm=1.0)[0]
+    probe = LinearProbe(shape=(64, 64))
+    plain = sample_image(volume, volume.goal, probe)
+    errors = {}
+    for delta_mm in (2.0, 5.0):
+        pressed = sample_image(volume, volume.goal, probe, depth_map=depth_map(delta_mm * 1e-3, 0.030)).astype(np.float32)
+        ours = compress_rows(torch.from_numpy(plain.astype(np.float32))[None, None], np.array([delta_mm]), 30.0, 80.0)[0, 0].numpy()
+        rows = slice(0, 60)  # the last rows need tissue below the stored image
+        errors[delta_mm] = (np.abs(ours[rows] - pressed[rows]).mean(), np.abs(plain[rows] - pressed[rows]).mean())
+        assert errors[delta_mm][0] < 0.35 * errors[delta_mm][1], errors
+    assert torch.equal(compress_rows(torch.ones(1, 2, 8, 3), np.array([0.0]), 30.0, 80.0), torch.ones(1, 2, 8, 3))  # no press
+    states = torch.randint(0, 255, (4, 3, 16, 12), dtype=torch.uint8)
+    assert torch.equal(Augmentation(compression_mm=0.0)(states, np.random.default_rng(3)), Augmentation()(states, np.random.default_rng(3)))
+    pressed_states = Augmentation(compression_mm=5.0, code_rows=1)(states, np.random.default_rng(3))
+    assert torch.equal(pressed_states[:, :, 0], states[:, :, 0]) and not torch.equal(pressed_states, Augmentation(code_rows=1)(states, np.random.default_rng(3)))

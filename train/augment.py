@@ -11,7 +11,13 @@ of the training checkpoint):
   deviation ``speckle`` (in log units), fixed over the frames of a stack (a new speckle
   realisation, as a new scan of the same tissue);
 * **shift**: the image moved by up to ``shift`` pixels along each axis, zero-filled
-  (small differences in probe placement).
+  (small differences in probe placement);
+* **compression** (off unless ``compression_mm > 0``): the tissue under the probe pressed
+  by an indentation ``delta ~ U(0, compression_mm)``, the rows resampled as
+  :mod:`sono_mj.compression` images a pressing probe (the top ``layer_depth_mm`` squeezed
+  to ``layer_depth_mm - delta``, everything below moved up by ``delta``, the bottom rows
+  zero). An agent trained with ``robot="none"`` sees undeformed tissue; with the arm
+  pressing 5 N the near-field anatomy sits 3.3 mm higher (:func:`compress_rows`).
 
 Zero pixels (outside the patient, below the imaging depth) stay zero under gain, contrast
 and speckle. The result is uint8 of the input's shape.
@@ -19,28 +25,33 @@ and speckle. The result is uint8 of the input's shape.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
+from sono_mj.compression import compressed_depth
+
 
 @dataclass(frozen=True)
 class Augmentation:
-    """Strengths of the four transforms (see the module docstring); 1.0 / 0 switch one off."""
+    """Strengths of the transforms (see the module docstring); 1.0 / 0 switch one off."""
 
     gain: float = 1.25
     contrast: float = 1.25
     speckle: float = 0.15
     shift: int = 2
     code_rows: int = 0  # top rows that are not image (the env's action code): kept as they are
+    compression_mm: float = 0.0
+    layer_depth_mm: float = 30.0  # sono_mj.compression.TissueModel.layer_depth
+    image_depth_mm: float = 80.0  # the depth the image rows span (sono_mj.imaging.LinearProbe.depth)
 
     def __call__(self, states: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         """Augment uint8 states ``(B, k, H, W)``; returns a new uint8 tensor."""
         if states.dtype != torch.uint8 or states.ndim != 4:
             raise ValueError(f"augmentation expects uint8 states (B, k, H, W), got {states.dtype} {tuple(states.shape)}")
         if self.code_rows:
-            images = Augmentation(self.gain, self.contrast, self.speckle, self.shift)(states[:, :, self.code_rows:], rng)
+            images = replace(self, code_rows=0)(states[:, :, self.code_rows:], rng)
             return torch.cat([states[:, :, : self.code_rows], images], dim=2)
         b, _, h, w = states.shape
         x = states.float().div_(255.0)
@@ -60,7 +71,40 @@ class Augmentation:
                 xs, xd = (slice(0, w - dx[i]), slice(dx[i], w)) if dx[i] >= 0 else (slice(-dx[i], w), slice(0, w + dx[i]))
                 shifted[i, :, yd, xd] = x[i, :, ys, xs]
             x = shifted
+        if self.compression_mm > 0:  # drawn last: without it the random stream is the same as before
+            x = compress_rows(x, rng.uniform(0.0, self.compression_mm, size=b), self.layer_depth_mm, self.image_depth_mm)
         return x.mul_(255.0).round_().clamp_(0, 255).to(torch.uint8)
+
+
+def image_depth_mm(probe: str) -> float:
+    """The depth (mm) the image rows of the environment's ``probe`` ("linear", "convex") span."""
+    from sono_mj.imaging import ConvexProbe, LinearProbe
+
+    geometries = {"linear": LinearProbe, "convex": ConvexProbe}
+    if probe not in geometries:
+        raise ValueError(f"probe must be one of {sorted(geometries)}, got {probe!r}")
+    return float(geometries[probe]().depth * 1e3)
+
+
+def compress_rows(images: torch.Tensor, indentation_mm: np.ndarray, layer_depth_mm: float, image_depth_mm: float) -> torch.Tensor:
+    """Images ``(B, k, H, W)`` (rows = depth, row ``r`` at ``z = (r + 1/2) D_img / H``) as a
+    probe pressing state ``i`` by ``indentation_mm[i]`` would show them: row ``r`` takes the
+    undeformed tissue at :func:`sono_mj.compression.compressed_depth` ``z'(z)``, linearly
+    interpolated between rows; ``z'`` beyond the last row (tissue the image never held) is 0."""
+    b, _, h, w = images.shape
+    z = (np.arange(h) + 0.5) / h * image_depth_mm
+    source = np.stack([compressed_depth(z, float(d), layer_depth_mm) for d in indentation_mm]) / image_depth_mm * h - 0.5
+    inside = torch.from_numpy(source <= h - 1).to(images.dtype)
+    source = np.clip(source, 0.0, h - 1)
+    lo = np.floor(source).astype(np.int64)
+    hi = np.minimum(lo + 1, h - 1)
+    frac = torch.from_numpy(source - lo).to(images.dtype)
+
+    def rows(index: np.ndarray) -> torch.Tensor:
+        return torch.gather(images, 2, torch.from_numpy(index).view(b, 1, h, 1).expand(b, images.shape[1], h, w))
+
+    weight = lambda t: t.view(b, 1, h, 1)  # noqa: E731
+    return (rows(lo) * (1 - weight(frac)) + rows(hi) * weight(frac)) * weight(inside)
 
 
 def drop_action_codes(states: torch.Tensor, rng: np.random.Generator, probability: float) -> torch.Tensor:

@@ -141,6 +141,8 @@ class Config:
     expert_labels: bool = _arg(False, "the expert's action at every agent state supervises the large-margin term during RL (DAgger-style)")
     expert_label_weight: float = _arg(1.0, "weight of the large-margin term on expert labels during RL")
     augment: bool = _arg(False, "augment sampled states: gain, contrast, speckle re-draw, small shifts (train/augment.py)")
+    augment_compression_mm: float = _arg(0.0, "with --augment, also press the tissue by an indentation ~ U(0, this) mm "
+                                         "(train.augment.compress_rows: the arm's 5 N press indents 3.3 mm; 0: off)")
     extra_patients: int = _arg(0, "fresh virtual patients from the cohort generator beside the training volumes (never a test subject)")
     extra_scans: int = _arg(0, "further scans of each training subject beside the training volumes (never a test volume)")
     # -- learning curves on the test split (never used to pick a checkpoint)
@@ -745,9 +747,10 @@ def train(cfg: Config) -> dict[str, Any]:
     aug_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, cfg.seed])))
     augment = None
     if cfg.augment:
-        from train.augment import Augmentation
+        from train.augment import Augmentation, image_depth_mm
 
-        augmentation = Augmentation(code_rows=int(cfg.action_code))
+        augmentation = Augmentation(code_rows=int(cfg.action_code), compression_mm=cfg.augment_compression_mm,
+                                    image_depth_mm=image_depth_mm(cfg.probe))
         augment = lambda x: augmentation(x.cpu(), aug_rng).to(device)  # noqa: E731
     lr_at = paper_lr_schedule(cfg.lr_boundaries, cfg.lr_values)
     policy = GreedyQPolicy(q_net, device)
