@@ -3,6 +3,8 @@ it collects, and that the classifier fits what it is trained on."""
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,8 +12,9 @@ import torch
 
 import sono_mj  # noqa: F401
 from sono_mj.phantom import phantom_volumes
+from sono_mj.task import NUM_ACTIONS
 from train.sononet import SonoNet16
-from train.supervised import StateSet, action_metrics, collect_states, predict, train_classifier
+from train.supervised import STATE_ARRAYS, FrameStacks, StateSet, action_metrics, collect_states, predict, train_classifier
 
 
 def test_action_metrics_match_hand_counts() -> None:
@@ -96,14 +99,133 @@ def test_dagger_states_grow_in_place_as_a_concatenation_would(env: gym.Env) -> N
     first = collect_states(env, 20, None, 0.5, seed=3, progress=False)
     extra = collect_states(env, 15, None, 0.5, seed=4, progress=False)
     states = StateSet(first, capacity=40)
-    before = states.arrays["obs"]
+    before = states.arrays["frames"]
     states.append(extra)
     data = states.view()
-    for key in first:
+    for key in STATE_ARRAYS:
         np.testing.assert_array_equal(data[key], np.concatenate([first[key], extra[key]]))
-    assert states.arrays["obs"] is before and np.shares_memory(data["obs"], before)  # no copy
+    # the stacks too: the appended episode starts are offset by the 20 states held
+    np.testing.assert_array_equal(data["obs"], np.concatenate([np.asarray(first["obs"]), np.asarray(extra["obs"])]))
+    np.testing.assert_array_equal(data["obs"].episode_start[20:], extra["obs"].episode_start + 20)
+    assert states.arrays["frames"] is before and np.shares_memory(data["obs"].frames, before)  # no copy
     with pytest.raises(ValueError, match="exceed the capacity 40"):
         states.append(extra)
+
+
+def test_the_frame_store_rebuilds_the_envs_observations_across_episodes() -> None:
+    """Each state's newest frame is stored once; the stacks rebuilt from them are the
+    environment's own observations, byte for byte, across episode boundaries (the reset
+    frame repeated at the start of an episode), in about 1/K of the memory."""
+    volumes = phantom_volumes(1, voxel_mm=2.0)
+
+    def make() -> gym.Env:
+        return gym.make("SonoMJ/ProbeNav-v0", volumes=volumes, image_shape=(32, 32), max_steps=12, frame_stack=8, action_code=True)
+
+    n, seed = 50, 5
+    actions = np.random.default_rng(11).integers(NUM_ACTIONS, size=n)
+    moves = iter(actions)
+    data = collect_states(make(), n, lambda obs: int(next(moves)), 0.0, seed=seed, progress=False)
+
+    # the reference: the environment's observations under the same seeds and actions
+    env = make()
+    reference, episode, steps, longest = [], 0, 0, 0
+    obs, _ = env.reset(seed=int(np.random.SeedSequence([3, seed, 0]).generate_state(1)[0]))
+    for action in actions:
+        reference.append(obs.copy())
+        longest = max(longest, steps)
+        obs, _, terminated, truncated, _ = env.step(int(action))
+        steps += 1
+        if terminated or truncated:
+            episode, steps = episode + 1, 0
+            obs, _ = env.reset(seed=int(np.random.SeedSequence([3, seed, episode]).generate_state(1)[0]))
+    reference = np.stack(reference)
+    assert episode >= 3 and longest >= 8  # several boundaries, and states whose 8 frames are all moves
+    stacks = data["obs"]
+    assert isinstance(stacks, FrameStacks) and stacks.shape == reference.shape == (n, 8, 33, 32) and stacks.dtype == np.uint8
+    assert np.asarray(stacks).tobytes() == reference.tobytes()
+    for i in range(n):
+        assert stacks[i].tobytes() == reference[i].tobytes()
+    index = np.array([3, 0, 49, 12, 12, -1])
+    np.testing.assert_array_equal(stacks[index], reference[index])
+    np.testing.assert_array_equal(stacks[-7:], reference[-7:])
+    np.testing.assert_array_equal(stacks[5:40:3], reference[5:40:3])
+    np.testing.assert_array_equal(stacks[7, 2], reference[7, 2])
+    np.testing.assert_array_equal(stacks.window(-7), reference[-7:])  # a lazy tail reads the frames before it
+    assert len(stacks.window(-7)) == 7 and np.shares_memory(stacks.window(-7).frames, stacks.frames)
+    with pytest.raises(IndexError):
+        stacks[n]
+    # memory: one frame (and one index) per state instead of 8
+    full = n * 8 * 33 * 32
+    assert stacks.nbytes == n * 33 * 32 + n * 8 and stacks.nbytes < 1.01 * full / 8
+
+
+def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, capsys, request) -> None:
+    """A run checkpoints after every round; killed in round 2 and resumed, it ends with the
+    uninterrupted run's network (bit for bit), per-round figures and evaluation; a resume
+    with other arguments or without a checkpoint is refused."""
+    import train.supervised as sup
+
+    threads = torch.get_num_threads()  # --threads 1 (a tiny network: 8x less CPU on a busy machine) is set process-wide
+    request.addfinalizer(lambda: torch.set_num_threads(threads))
+
+    volumes = phantom_volumes(1, voxel_mm=2.0)
+
+    def phantom_env(args, split, **extra):
+        return gym.make("SonoMJ/ProbeNav-v0", volumes=volumes, image_shape=tuple(args.image_shape), frame_stack=args.frame_stack,
+                        action_code=args.action_code, max_steps=10, mode="train")
+
+    def fake_closed_loop(net, setting, split, *args, **kwargs):
+        return {"split": split, "weight_sum": float(sum(v.double().sum() for v in net.state_dict().values()))}
+
+    monkeypatch.setattr(sup, "make_env", phantom_env)
+    monkeypatch.setattr(sup, "closed_loop", fake_closed_loop)
+    flags = ["--image-shape", "32", "32", "--frame-stack", "4", "--action-code", "--width", "0.25", "--states", "40",
+             "--test-states", "16", "--heldout-states", "16", "--dagger-rounds", "2", "--dagger-states", "16", "--epochs", "2",
+             "--dagger-epochs", "1", "--batch-size", "8", "--augment", "--threads", "1", "--no-progress"]
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    assert sup.main([*flags, "--out", str(full)]) == 0
+
+    class Killed(Exception):
+        pass
+
+    real_collect = sup.collect_states
+
+    def collect_until_round_2(env, num_states, behaviour, expert_prob, seed, progress=True, desc="states"):
+        if desc == "DAgger round 2":  # killed while collecting round 2: rounds 0 and 1 are checkpointed
+            raise Killed
+        return real_collect(env, num_states, behaviour, expert_prob, seed, progress, desc)
+
+    monkeypatch.setattr(sup, "collect_states", collect_until_round_2)
+    with pytest.raises(Killed):
+        sup.main([*flags, "--out", str(killed)])
+    monkeypatch.setattr(sup, "collect_states", real_collect)
+    checkpoint = torch.load(killed / "checkpoint.pt", weights_only=False)
+    assert checkpoint["round"] == 1 and checkpoint["states_file"] == "checkpoint-states-round1.npz"
+    assert sorted(p.name for p in killed.glob("checkpoint*")) == ["checkpoint-states-round1.npz", "checkpoint.pt"]  # the latest only
+    assert not (killed / "q_network.pt").exists()
+
+    with pytest.raises(SystemExit):
+        sup.main([*flags, "--out", str(killed), "--resume", "--states", "41", "--seed", "3"])
+    err = capsys.readouterr().err
+    assert "--seed 0 there, 3 here" in err and "--states 40 there, 41 here" in err and str(killed / "checkpoint.pt") in err
+    with pytest.raises(SystemExit):
+        sup.main([*flags, "--out", str(tmp_path / "none"), "--resume"])
+    assert f"no checkpoint {tmp_path / 'none' / 'checkpoint.pt'}" in capsys.readouterr().err
+
+    assert sup.main([*flags, "--out", str(killed), "--resume"]) == 0
+    a, b = (torch.load(run / "q_network.pt", weights_only=True)["state_dict"] for run in (full, killed))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    ra, rb = (json.loads((run / "supervised.json").read_text()) for run in (full, killed))
+    assert rb["resumed_after_rounds"] == [1] and "resumed_after_rounds" not in ra
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in ra["rounds"]]
+    assert [r["round"] for r in ra["rounds"]] == [0, 1, 2] and strip == [{k: v for k, v in r.items() if k != "seconds"} for r in rb["rounds"]]
+    assert ra["closed_loop"] == rb["closed_loop"]
+    assert {k: v for k, v in ra["args"].items() if k != "out"} == {k: v for k, v in rb["args"].items() if k != "out"}
+    # the finished run keeps its checkpoint: the last round's states, for re-scoring
+    checkpoint = torch.load(killed / "checkpoint.pt", weights_only=False)
+    assert checkpoint["round"] == 2
+    with np.load(killed / checkpoint["states_file"]) as z:
+        assert z["train.frames"].shape == (72, 33, 32) and z["test.frames"].shape == (16, 33, 32)
 
 
 def test_init_network_with_another_memory_is_refused_naming_the_file(tmp_path, capsys) -> None:
