@@ -7,7 +7,7 @@ the evaluation protocol's cases (:func:`eval.evaluate.make_cases`: the setting's
 volumes x 3 seeded starts, test-time termination, the achieved pose) for each network and
 sorts every failed episode by where it ended, from the final probe pose in the goal's
 frame (``x_G`` across the spine, ``y_G`` the goal image's lateral axis, along the spine
-for the PSL view) and the heading (:func:`train.supervised.heading_deg`: the turn about
+for the PSL view) and the heading (:func:`sono_mj.task.heading_deg`: the turn about
 world z from the goal's array axis to the probe's):
 
 * ``beside along the spine``: heading within :data:`ALIGNED_DEG` of the goal's, within
@@ -92,7 +92,7 @@ def classify_policy(policy: Any, setting: str = "intra", seed: int = 0, voxel_mm
     """Run the protocol's cases for ``policy`` and classify each episode's end."""
     from tqdm.auto import tqdm
 
-    from train.supervised import TURNS, heading_deg
+    from sono_mj.task import TURNS, heading_deg
 
     env = make_env(setting=setting, volumes=volumes, voxel_mm=voxel_mm, max_steps=max_steps, **policy.env_kwargs)
     num_volumes = env.unwrapped.num_volumes

@@ -16,7 +16,7 @@ from sono_mj.exceptions import ConfigurationError
 from sono_mj.phantom import phantom_volumes
 from train.augment import Augmentation
 from train.sononet import SonoNet16
-from train.supervised import heading_deg
+from sono_mj.task import heading_deg
 
 
 @pytest.fixture(scope="module")

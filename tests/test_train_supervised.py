@@ -267,3 +267,24 @@ def test_robot_flag_images_the_states_at_the_arms_pose_and_evaluates_with_it(mon
     with pytest.raises(RuntimeError, match="stop here"):
         closed_loop(SonoNet16(4, 10, 0.25), "intra", "test", 2.0, (32, 32), 1, False, robot="iiwa")
     assert seen["robot"] == "iiwa"
+
+
+def test_compression_augmentation_needs_augment_and_reaches_the_classifier(monkeypatch, capsys) -> None:
+    import train.augment
+    from train.supervised import main
+
+    with pytest.raises(SystemExit):
+        main(["--augment-compression-mm", "5", "--out", "unused"])
+    assert "--augment-compression-mm is part of the augmentation: it needs --augment" in capsys.readouterr().err
+    seen = []
+    real = train.augment.Augmentation
+
+    def recording(*args, **kwargs):
+        seen.append(kwargs.get("compression_mm"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train.augment, "Augmentation", recording)
+    data = {"obs": np.zeros((8, 4, 16, 16), np.uint8), "expert": np.zeros(8, np.int64), "goal_in_probe": np.zeros((8, 7), np.float32)}
+    train_classifier(SonoNet16(4, 10, 0.25), data, epochs=1, lr=1e-3, batch_size=4, seed=0, progress=False, augment=True,
+                     compression_mm=5.0)
+    assert seen == [5.0]

@@ -68,7 +68,7 @@ import torch.nn.functional as F
 
 import sono_mj  # noqa: F401  (registers SonoMJ/ProbeNav-v0)
 from sono_mj.backends import use_headless_gl
-from sono_mj.task import ACTION_NAMES, NUM_ACTIONS
+from sono_mj.task import NUM_ACTIONS, heading_deg, turn_round
 from train.aux import POSE_TARGET_SIZE, aux_pose_loss, goal_in_probe
 from train.sononet import SonoNet16
 
@@ -246,33 +246,14 @@ def collect_states(env: gym.Env, num_states: int, behaviour: Behaviour | None, e
             "goal_in_probe": targets}
 
 
-def heading_deg(probe: np.ndarray, goal: np.ndarray) -> float:
-    """Signed angle (deg, (-180, 180]) about world z from the goal's array axis y_P to the
-    probe's, both projected on the horizontal plane: 0 = the goal's heading, 180 = the
-    same plane seen from the other end, +-90 = a transverse view."""
-    a, b = probe[:2, 1], goal[:2, 1]
-    return float(np.degrees(np.arctan2(b[0] * a[1] - b[1] * a[0], b @ a)))
-
-
-#: The turns about the probe axis, ``+rz`` first.
-TURNS = (ACTION_NAMES.index("+rz"), ACTION_NAMES.index("-rz"))
-
-
 def turn_round_labels(data: dict[str, Any], threshold_deg: float) -> np.ndarray:
-    """The expert's actions, except that where the probe is turned by more than
-    ``threshold_deg`` from the goal's heading and the expert turns, the label is ``+rz``
-    whichever way is shorter. A prone back is nearly mirror-symmetric: a view at heading
-    ``+h`` and its mirror image at ``-h`` show the same image while the shorter turns go
-    opposite ways, so the plain labels contradict each other and an imitator turns back and
-    forth until the convergence rule ends the episode. One fixed sense costs at most
-    ``2 * (180 - threshold_deg)`` degrees more turning. 150 deg covers the turned-round views
-    only; 90 deg the transverse ones as well (docs/training.md, "One sense for the far
-    turns": 44 % -> 74 % of the intra-patient test cases)."""
-    labels = data["expert"].copy()
-    if threshold_deg > 0:
-        turned = (np.abs(data["heading_deg"]) > threshold_deg) & np.isin(labels, TURNS)
-        labels[turned] = TURNS[0]
-    return labels
+    """The expert's actions of ``data`` with one sense for the far turns
+    (:func:`sono_mj.task.turn_round` on the stored headings): ``+rz`` wherever the probe is
+    turned more than ``threshold_deg`` from the goal's heading and the expert turns. 150 deg
+    covers the turned-round views only; 90 deg the transverse ones as well (docs/training.md,
+    "One sense for the far turns": 44 % -> 74 % of the intra-patient test cases), 45 deg more
+    of them ("45 deg labels")."""
+    return turn_round(data["expert"], data["heading_deg"], threshold_deg)
 
 
 class StateSet:
@@ -357,9 +338,11 @@ def action_metrics(pred: np.ndarray, data: dict[str, Any]) -> dict[str, Any]:
 
 def train_classifier(net: torch.nn.Module, data: dict[str, Any], epochs: int, lr: float, batch_size: int,
                      seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0,
-                     labels: np.ndarray | None = None, aux_weight: float = 0.0, code_dropout: float = 0.0) -> list[float]:
+                     labels: np.ndarray | None = None, aux_weight: float = 0.0, code_dropout: float = 0.0,
+                     compression_mm: float = 0.0) -> list[float]:
     """Cross-entropy on ``labels`` (default: the expert's actions; ``augment``:
-    :class:`train.augment.Augmentation` on every batch; ``code_dropout``: the action codes
+    :class:`train.augment.Augmentation` on every batch, with the tissue pressed by up to
+    ``compression_mm``, :func:`train.augment.compress_rows`; ``code_dropout``: the action codes
     of that fraction of the states dropped, :func:`train.augment.drop_action_codes`), plus
     ``aux_weight`` times the auxiliary pose loss (:mod:`train.aux`; the network needs
     ``aux_outputs``); returns the mean loss of each epoch."""
@@ -367,7 +350,7 @@ def train_classifier(net: torch.nn.Module, data: dict[str, Any], epochs: int, lr
 
     from train.augment import Augmentation, drop_action_codes
 
-    augmentation = Augmentation(code_rows=code_rows) if augment else None
+    augmentation = Augmentation(code_rows=code_rows, compression_mm=compression_mm) if augment else None
     rng = np.random.default_rng(np.random.SeedSequence([5, seed]))
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     n = len(data["expert"])
@@ -457,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
+    parser.add_argument("--augment-compression-mm", type=float, default=0.0, metavar="MM",
+                        help="with --augment, press the tissue of each state by an indentation ~ U(0, MM) mm as the arm's 5 N "
+                        "press does (3.3 mm; train.augment.compress_rows; 0: off)")
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
     parser.add_argument("--frame-stack", type=int, default=4, help="frames stacked in a state (the paper: 4; more is a longer memory)")
     parser.add_argument("--code-dropout", type=float, default=0.0, metavar="P",
@@ -561,6 +547,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     use_headless_gl()  # before mujoco is first imported (--robot iiwa); a user's MUJOCO_GL stays
     if args.code_dropout and not args.action_code:
         parser.error("--code-dropout drops action codes: it needs --action-code")
+    if args.augment_compression_mm and not args.augment:
+        parser.error("--augment-compression-mm is part of the augmentation: it needs --augment")
     out = Path(args.out)
     resumed = load_round(out, args, parser) if args.resume else None
     init_blob = torch.load(args.init, map_location="cpu", weights_only=True) if args.init and resumed is None else None
@@ -616,7 +604,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         epochs = args.epochs if round_ == 0 else args.dagger_epochs
         losses = [] if epochs == 0 else train_classifier(net, data, epochs, args.lr, args.batch_size,
                                   args.seed + round_, progress, args.augment, int(args.action_code),
-                                  turn_round_labels(data, args.turn_round_deg), args.aux_pose, args.code_dropout)
+                                  turn_round_labels(data, args.turn_round_deg), args.aux_pose, args.code_dropout,
+                                  args.augment_compression_mm)
         seen = last_states(data, args.test_states)
         entry = {
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
