@@ -450,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--coord-conv", action="store_true", help="two input channels with each pixel's row and column (train/sononet.py)")
     parser.add_argument("--turn-round-deg", type=float, default=0.0,
                         help="label +rz where the probe is turned more than this from the goal's heading and the expert turns "
-                        "(0: off; 90 is the best measured)")
+                        "(0: off; 45 is the best measured, docs/training.md)")
     parser.add_argument("--aux-pose", type=float, default=0.0, metavar="W",
                         help="weight of the auxiliary goal-in-probe-frame regression (train/aux.py; 0: off)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
