@@ -30,7 +30,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from sono_mj.compression import compressed_depth
+from sono_mj.compression import TissueModel, compressed_depth
+from sono_mj.imaging import ConvexProbe, LinearProbe
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,8 @@ class Augmentation:
     shift: int = 2
     code_rows: int = 0  # top rows that are not image (the env's action code): kept as they are
     compression_mm: float = 0.0
-    layer_depth_mm: float = 30.0  # sono_mj.compression.TissueModel.layer_depth
-    image_depth_mm: float = 80.0  # the depth the image rows span (sono_mj.imaging.LinearProbe.depth)
+    layer_depth_mm: float = TissueModel.layer_depth * 1e3  # the environment's tissue layer
+    image_depth_mm: float = LinearProbe.depth * 1e3  # the depth the image rows span (image_depth_mm(probe))
 
     def __call__(self, states: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         """Augment uint8 states ``(B, k, H, W)``; returns a new uint8 tensor."""
@@ -78,8 +79,6 @@ class Augmentation:
 
 def image_depth_mm(probe: str) -> float:
     """The depth (mm) the image rows of the environment's ``probe`` ("linear", "convex") span."""
-    from sono_mj.imaging import ConvexProbe, LinearProbe
-
     geometries = {"linear": LinearProbe, "convex": ConvexProbe}
     if probe not in geometries:
         raise ValueError(f"probe must be one of {sorted(geometries)}, got {probe!r}")

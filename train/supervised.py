@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -495,20 +494,13 @@ def save_round(out: Path, round_: int, args: argparse.Namespace, net: SonoNet16,
     then :data:`CHECKPOINT` naming it (:func:`train.checkpoint.atomic_torch_save`), then
     the states files of older rounds are deleted. A kill at any moment leaves the
     checkpoint naming a complete states file."""
-    from train.checkpoint import atomic_torch_save, rng_state
-    from train.replay import fsync_path
+    from train.checkpoint import atomic_torch_save, atomic_write, rng_state
 
     name = STATES_FILE.format(round=round_)
     arrays: dict[str, np.ndarray] = {}
     for part, data in zip(STATE_PARTS, (states.view(), test, heldout)):
         arrays.update({f"{part}.{k}": v for k, v in state_arrays(data).items()})
-    tmp = out / f".{name}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, out / name)
-    fsync_path(out)
+    atomic_write(out / name, lambda fh: np.savez(fh, **arrays))  # streamed: no in-memory copy of the states
     atomic_torch_save({"round": round_, "args": result_arguments(args), "net_config": net.config(), "state_dict": net.state_dict(),
                        "rng": rng_state(), "report": report, "states_file": name}, out / CHECKPOINT)
     for old in out.glob(STATES_FILE.format(round="*")):
