@@ -288,3 +288,36 @@ def test_compression_augmentation_needs_augment_and_reaches_the_classifier(monke
     train_classifier(SonoNet16(4, 10, 0.25), data, epochs=1, lr=1e-3, batch_size=4, seed=0, progress=False, augment=True,
                      compression_mm=5.0)
     assert seen == [5.0]
+
+
+def test_own_volumes_train_without_a_test_split_and_the_closed_loop_runs_on_them(tmp_path, monkeypatch, request) -> None:
+    """``--volumes``: states come from the files (not the cohort), no test states are
+    collected or scored, and the closed loop evaluates the training split of those files
+    only; ``--no-closed-loop`` skips it."""
+    import train.supervised as sup
+    from sono_mj.volume import save_volume
+
+    threads = torch.get_num_threads()
+    request.addfinalizer(lambda: torch.set_num_threads(threads))
+    path = str(save_volume(phantom_volumes(1, voxel_mm=2.0)[0], tmp_path / "phantom.npz"))
+    made, evaluated = [], []
+    real_make_env = sup.make_env
+
+    def recording_env(args, split, **extra):
+        env = real_make_env(args, split, **extra)
+        made.append((split, env.unwrapped.num_volumes))
+        return env
+
+    monkeypatch.setattr(sup, "make_env", recording_env)
+    monkeypatch.setattr(sup, "closed_loop", lambda net, setting, split, *a: evaluated.append((split, a[-1])) or {"split": split})
+    flags = ["--volumes", path, "--image-shape", "32", "32", "--width", "0.25", "--states", "24", "--heldout-states", "8",
+             "--epochs", "1", "--batch-size", "8", "--threads", "1", "--no-progress"]
+    assert sup.main([*flags, "--out", str(tmp_path / "a")]) == 0
+    assert made == [("train", 1)] and evaluated == [("train", [path])]  # the file's one volume, not the cohort's split
+    report = json.loads((tmp_path / "a" / "supervised.json").read_text())
+    assert report["rounds"][0]["test"] is None and report["rounds"][0]["train_heldout"]["accuracy"] >= 0
+    evaluated.clear()
+    assert sup.main([*flags, "--out", str(tmp_path / "b"), "--no-closed-loop"]) == 0
+    assert evaluated == [] and "closed_loop" not in json.loads((tmp_path / "b" / "supervised.json").read_text())
+    with pytest.raises(SystemExit):
+        sup.main([*flags, "--extra-patients", "2", "--out", str(tmp_path / "c")])

@@ -6,6 +6,12 @@ Read top to bottom: the configuration (every hyperparameter a named ``--flag`` w
 default is the paper's value) and its presets, the environments and the episode
 bookkeeping, the losses, and :func:`train`, which runs
 
+0. **imitation** (``--imitation``, on in the quick preset; not in the paper): DAgger
+   imitation of the expert by ``python -m train.supervised`` (16 coded frames,
+   augmentation, fresh generated patients, ``imitation_rounds`` DAgger rounds) in
+   ``<run-dir>/imitation``; its network is the Q-network's start, as ``--init-network``
+   would make it (docs/training.md: the DQfD pre-training alone gives ~20 % of the test
+   cases, the imitator ~70 %);
 1. **demonstrations**: the expert (``env.unwrapped.expert_action()``, the argmax of the
    one-step ``delta d + delta theta``) collects ``pretrain_demos`` (100k) transitions into
    the replay memory;
@@ -77,7 +83,8 @@ class Config:
     """Every knob of a run; defaults are the paper's values (Sec. III-C, IV-B)."""
 
     # -- experiment
-    preset: str = _arg("paper", "paper: the full schedule; quick: <= 30 min on 2 CPU cores; smoke: < 2 min", choices=("paper", "quick", "smoke"))
+    preset: str = _arg("paper", "paper: the full schedule; quick: DAgger imitation + a short RL phase, about 1 h on 2 CPU cores; "
+                       "smoke: < 2 min", choices=("paper", "quick", "smoke"))
     robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
     setting: str = _arg("intra", "cohort split", choices=("intra", "inter"))
     conf: bool = _arg(False, "confidence-aware reward (SonoRL w/ conf)")
@@ -129,6 +136,18 @@ class Config:
     pretrain_lr: float = _arg(1e-2, "pre-training learning rate")
     init_network: str | None = _arg(None, "start the Q-network from this trained network (a run directory or q_network.pt of "
                                     "train.supervised or train.dqn, e.g. an imitator); its architecture must match", type=str)
+    imitation: bool = _arg(False, "phase 0: imitate the expert by DAgger (train.supervised, augmented, with fresh patients) in "
+                           "<run-dir>/imitation and start the Q-network from that network (the quick preset)")
+    imitation_robot: str = _arg("none", "pose backend of the imitation's states (none: 20x cheaper than the arm; the arm's press is "
+                                "imitated by compression augmentation)", choices=("none", "iiwa", "iiwa-kinematic"))
+    imitation_states: int = _arg(24_000, "imitation: expert/random states of the first round")
+    imitation_epochs: int = _arg(4, "imitation: epochs of the first round")
+    imitation_rounds: int = _arg(3, "imitation: DAgger rounds after the first (the network drives, the expert labels)")
+    imitation_round_states: int = _arg(12_000, "imitation: states added per DAgger round")
+    imitation_round_epochs: int = _arg(2, "imitation: epochs per DAgger round")
+    imitation_extra_patients: int = _arg(60, "imitation: fresh generated patients beside the training volumes (never a test subject)")
+    imitation_compression_mm: float = _arg(5.0, "imitation: tissue pressed by ~U(0, this) mm in the augmentation (the arm's 5 N: 3.3 mm)")
+    imitation_test_states: int = _arg(4_000, "imitation: states of the test volumes for its per-state accuracy (reported, never used to pick)")
     turn_round_deg: float = _arg(0.0, "the expert of the demonstrations and labels turns +rz wherever the probe is turned more than "
                                  "this from the goal's heading (sono_mj.task.turn_round; train.supervised --turn-round-deg; 0: the paper's expert)")
     margin: float = _arg(0.8, "DQfD large-margin l(a_E, a) for a != a_E")
@@ -170,13 +189,16 @@ class Config:
 #: Overrides of the reduced presets (explicit flags override these in turn).
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # <= 30 min on 2 CPU cores: 64x64 images, half-width SonoNet (234k parameters), 1 mm
-    # cohort voxels, the schedule cut to 1.5k training steps (15k interaction steps).
+    # About 1 h on 2 CPU cores: 64x64 images, half-width SonoNet (240k parameters) reading
+    # 16 frames that carry their moves, 1 mm cohort voxels; the Q-network starts from a
+    # DAgger imitator (phase 0, 45 deg turn labels), then 500 DQfD updates on 5k
+    # demonstrations and 20k interaction steps (2k training steps) of RL at small learning
+    # rates with the expert's labels on the agent's states (docs/training.md).
     "quick": dict(
-        image_shape=(64, 64), width=0.5, voxel_mm=1.0,
-        pretrain_demos=10_000, pretrain_updates=3_000, pretrain_lr=1e-3, buffer_size=30_000, demo_init=2_000,
-        iterations=2_000, target_update_interval=200, eps_decay_steps=10_000,
-        lr_boundaries=(700, 1_400, 1_800), lr_values=(1e-3, 5e-4, 2.5e-4, 1e-4),
+        image_shape=(64, 64), width=0.5, voxel_mm=1.0, frame_stack=16, action_code=True, turn_round_deg=45.0,
+        imitation=True, pretrain_demos=5_000, pretrain_updates=500, pretrain_lr=1e-4, buffer_size=30_000, demo_init=2_000,
+        iterations=2_000, target_update_interval=200, eps_decay_steps=10_000, expert_labels=True,
+        lr_boundaries=(700, 1_400, 1_800), lr_values=(1e-4, 1e-4, 5e-5, 2.5e-5),
         checkpoint_interval=5_000, log_interval=20, eval_episodes=24, eval_pretrained=True,
     ),
     # < 2 min on 2 CPU cores: proves the install and the whole pipeline, learns nothing.
@@ -553,6 +575,69 @@ def collect_step(rollout: Rollout, act_rng: np.random.Generator, cfg: Config, ep
     return envs.num_envs, finished
 
 
+#: Where phase 0 (``--imitation``) runs ``train.supervised`` inside the run directory.
+IMITATION_DIR = "imitation"
+
+
+def imitation_argv(cfg: Config, out: Path) -> list[str]:
+    """The ``python -m train.supervised`` arguments of the run's imitation phase: the run's
+    images, network, expert (turn rule), setting, seed and threads, the ``imitation_*``
+    sizes, augmentation on; no closed loop (the run evaluates its own network)."""
+    argv = ["--setting", cfg.setting, "--robot", cfg.imitation_robot, "--voxel-mm", str(cfg.voxel_mm),
+            "--image-shape", *(str(n) for n in cfg.image_shape), "--width", str(cfg.width), "--frame-stack", str(cfg.frame_stack),
+            "--states", str(cfg.imitation_states), "--epochs", str(cfg.imitation_epochs), "--test-states", str(cfg.imitation_test_states),
+            "--dagger-rounds", str(cfg.imitation_rounds), "--dagger-states", str(cfg.imitation_round_states),
+            "--dagger-epochs", str(cfg.imitation_round_epochs), "--extra-patients", str(cfg.imitation_extra_patients),
+            "--turn-round-deg", str(cfg.turn_round_deg), "--augment", "--augment-compression-mm", str(cfg.imitation_compression_mm),
+            "--seed", str(cfg.seed), "--threads", str(cfg.threads), "--out", str(out), "--no-closed-loop"]
+    argv += ["--action-code"] if cfg.action_code else []
+    argv += ["--coord-conv"] if cfg.coord_conv else []
+    argv += ["--volumes", *cfg.volumes] if cfg.volumes else []
+    argv += [] if cfg.progress else ["--no-progress"]
+    return argv
+
+
+def check_imitation(cfg: Config) -> None:
+    """Refuse, before any work, an ``--imitation`` run whose imitator could not start its
+    Q-network (``train.supervised`` trains a plain SonoNet-16 on ProbeNav-v0 with the
+    linear probe)."""
+    clashes = [("--init-network", cfg.init_network is not None), ("--dueling", cfg.dueling), ("--no-head-norm", not cfg.head_norm),
+               (f"--env-id {cfg.env_id}", cfg.env_id != "SonoMJ/ProbeNav-v0"), (f"--probe {cfg.probe}", cfg.probe != "linear"),
+               ("--volumes with --imitation-extra-patients > 0 (generated patients come from the built-in cohort)",
+                bool(cfg.volumes) and cfg.imitation_extra_patients > 0)]
+    found = [name for name, clash in clashes if clash]
+    if found:
+        raise SystemExit(f"--imitation (train.supervised's network starts the Q-network) does not go with {', '.join(found)}")
+
+
+def imitate(cfg: Config, run_dir: Path) -> Path:
+    """Phase 0 (``--imitation``): DAgger imitation of the expert by ``train.supervised`` in
+    ``run_dir / IMITATION_DIR``; returns that directory, whose ``q_network.pt`` starts the
+    Q-network. With ``--resume`` a finished imitation is kept and an unfinished one
+    continues after its last checkpointed round (``train.supervised --resume``)."""
+    from train import supervised
+
+    out = run_dir / IMITATION_DIR
+    report = out / "supervised.json"
+    if cfg.resume and (out / "q_network.pt").is_file() and report.is_file() and "seconds" in json.loads(report.read_text()):
+        return out
+    argv = imitation_argv(cfg, out)
+    if cfg.resume and (out / supervised.CHECKPOINT).is_file():
+        argv.append("--resume")
+    supervised.main(argv)
+    return out
+
+
+def imitation_summary(out: Path) -> dict[str, Any]:
+    """The imitation phase's figures from its ``supervised.json``: run time and the last
+    round's per-state accuracy (test states when the run has a test split)."""
+    report = json.loads((out / "supervised.json").read_text())
+    last = report["rounds"][-1]
+    return {"run_dir": str(out), "seconds": report.get("seconds"), "training_states": last["training_states"],
+            "test_accuracy": last["test"]["accuracy"] if last.get("test") else None,
+            "train_heldout_accuracy": last["train_heldout"]["accuracy"]}
+
+
 def load_initial_network(q_net: SonoNet16, path: str | Path) -> None:
     """Copy the weights of the trained network at ``path`` into ``q_net`` (``--init-network``):
     the same architecture (frames, actions, width, dueling, head norm, action code, coordinate planes) or a
@@ -708,6 +793,8 @@ def train(cfg: Config) -> dict[str, Any]:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
     if not 0.0 <= cfg.demo_epsilon <= 1.0:
         raise SystemExit(f"--demo-epsilon must be in [0, 1], got {cfg.demo_epsilon}")
+    if cfg.imitation:
+        check_imitation(cfg)
     run_dir = Path(cfg.run_dir or cfg.default_run_dir())
     iterations = cfg.resolved_iterations()
     ckpt_path = latest_checkpoint(run_dir) if cfg.resume else None
@@ -715,14 +802,19 @@ def train(cfg: Config) -> dict[str, Any]:
         raise SystemExit(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
+    resolved = {**asdict(cfg), "run_dir": str(run_dir), "iterations": iterations, "interaction_steps": iterations * cfg.train_frequency,
+                "device_resolved": str(device), "torch": torch.__version__, "gymnasium": gym.__version__}
+    atomic_write_bytes(run_dir / "config.json", json.dumps(resolved, indent=2).encode())
+    # -- phase 0 (--imitation): before any seeding, so that the rest is the run that
+    # --init-network <run-dir>/imitation would make
+    start_network = cfg.init_network
+    if cfg.imitation:
+        start_network = None if ckpt_path is not None else str(imitate(cfg, run_dir))
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     torch.manual_seed(cfg.seed)
-    resolved = {**asdict(cfg), "run_dir": str(run_dir), "iterations": iterations, "interaction_steps": iterations * cfg.train_frequency,
-                "device_resolved": str(device), "torch": torch.__version__, "gymnasium": gym.__version__}
-    atomic_write_bytes(run_dir / "config.json", json.dumps(resolved, indent=2).encode())
 
     # -- line 1-3 of Algorithm 1: environments, networks, memory
     pool = None
@@ -734,8 +826,8 @@ def train(cfg: Config) -> dict[str, Any]:
     num_actions = int(envs.single_action_space.n)
     q_net = SonoNet16(cfg.frame_stack, num_actions, cfg.width, dueling=cfg.dueling, head_norm=cfg.head_norm,
                       action_code=cfg.action_code, coord_conv=cfg.coord_conv).to(device)
-    if cfg.init_network:
-        load_initial_network(q_net, cfg.init_network)
+    if start_network:
+        load_initial_network(q_net, start_network)
     if cfg.channels_last:
         q_net.channels_last()
     target_net = copy.deepcopy(q_net).eval()
@@ -935,6 +1027,8 @@ def train(cfg: Config) -> dict[str, Any]:
     envs.close()
     stopped = stop.requested or c["train_steps"] < iterations
     summary: dict[str, Any] = {"run_dir": str(run_dir), "counters": dict(c), "stopped_early": stopped}
+    if cfg.imitation:
+        summary["imitation"] = imitation_summary(run_dir / IMITATION_DIR)
     if not stopped:
         atomic_torch_save({"net_config": q_net.config(), "state_dict": q_net.state_dict(),
                            "image_shape": list(cfg.image_shape), "frame_stack": cfg.frame_stack}, run_dir / "q_network.pt")

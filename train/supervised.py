@@ -43,6 +43,11 @@ its stacked size). The run directory ``--out`` holds:
   re-scored);
 * ``q_network.pt``: the final network (:func:`train.checkpoint.load_trained_network`).
 
+``--volumes FILE...`` trains on one's own volumes instead of the built-in cohort: there
+is no test split then, so no test states and the closed loop runs on those volumes.
+``--no-closed-loop`` ends with the network (``train.dqn --imitation`` runs this command so
+as the start of its Q-network and evaluates the result itself).
+
 A killed run loses at most the round it was in: ``--resume`` with the same arguments
 (and ``--out``) continues after the checkpointed round and ends with the network and
 report of an uninterrupted run (collection and training seeds are per round; the
@@ -398,9 +403,10 @@ def greedy_behaviour(net: torch.nn.Module, epsilon: float, seed: int) -> Behavio
 
 def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float, image_shape: tuple[int, int],
                 max_volumes: int | None, progress: bool, action_code: bool = False, frame_stack: int = 4,
-                robot: str = "none") -> dict[str, Any]:
+                robot: str = "none", volumes: Sequence[str] | None = None) -> dict[str, Any]:
     """The greedy policy of ``net`` under :func:`eval.evaluate.evaluate`'s protocol, the
-    probe moved by ``robot`` (the backend it was trained with)."""
+    probe moved by ``robot`` (the backend it was trained with), on the setting's ``split``
+    or on ``volumes``."""
     from eval.evaluate import evaluate
     from eval.policy import QNetworkPolicy
     from train.dqn import row_figures
@@ -410,7 +416,7 @@ def closed_loop(net: torch.nn.Module, setting: str, split: str, voxel_mm: float,
         env_kwargs["action_code"] = True
     policy = QNetworkPolicy(net, label="supervised", env_kwargs=env_kwargs, threads=None)
     result = evaluate([(policy, "checkpoint", "supervised")], setting=setting, split=split, voxel_mm=voxel_mm,
-                      max_volumes=max_volumes, progress=progress, robot=robot)
+                      max_volumes=max_volumes, progress=progress, robot=robot, volumes=volumes)
     return {"split": split, "robot": robot, **row_figures(result.rows[0].summary)}
 
 
@@ -418,7 +424,8 @@ def make_env(args: argparse.Namespace, split: str, **extra: Any) -> gym.Env:
     """The run's environment on ``split``: every state is imaged at the pose that
     ``args.robot`` reaches (with the iiwa the probe presses and the tissue is compressed,
     so an imitator trained with ``none`` meets images it never saw)."""
-    return gym.make("SonoMJ/ProbeNav-v0", setting=args.setting, split=split, voxel_mm=args.voxel_mm,
+    source = {"volumes": list(args.volumes)} if args.volumes else {"setting": args.setting, "split": split}
+    return gym.make("SonoMJ/ProbeNav-v0", **source, voxel_mm=args.voxel_mm,
                     image_shape=tuple(args.image_shape), frame_stack=args.frame_stack, mode="train", robot=args.robot,
                     **({"action_code": True} if args.action_code else {}), **extra)
 
@@ -452,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(0: off; 45 is the best measured, docs/training.md)")
     parser.add_argument("--aux-pose", type=float, default=0.0, metavar="W",
                         help="weight of the auxiliary goal-in-probe-frame regression (train/aux.py; 0: off)")
+    parser.add_argument("--volumes", nargs="+", default=None, metavar="FILE",
+                        help="train on these volume files instead of the built-in cohort's training split (no test split then: "
+                             "no test states, the closed loop on these volumes only)")
     parser.add_argument("--extra-patients", type=int, default=0, help="fresh generated patients beside the training volumes")
     parser.add_argument("--extra-scans", type=int, default=0, help="further scans of each training subject (never a test volume)")
     parser.add_argument("--dagger-rounds", type=int, default=0)
@@ -459,6 +469,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dagger-epsilon", type=float, default=0.1)
     parser.add_argument("--dagger-epochs", type=int, default=3)
     parser.add_argument("--eval-max-volumes", type=int, default=None, help="closed-loop evaluation on the first N volumes only")
+    parser.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=True,
+                        help="end with the greedy policy closed-loop under eval.evaluate's protocol (--no-closed-loop: the "
+                             "network only, e.g. as the start of train.dqn --imitation, which evaluates its own)")
     parser.add_argument("--init", default=None, help="start from this network (a q_network.pt written by this command)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
@@ -477,7 +490,7 @@ CHECKPOINT = "checkpoint.pt"
 STATES_FILE = "checkpoint-states-round{round}.npz"
 #: Arguments that leave a run's results alone: a resumed run may give other values.
 #: (Bit-identity also needs the same machine and torch thread count.)
-RESUME_FREE = ("resume", "out", "no_progress", "threads")
+RESUME_FREE = ("resume", "out", "no_progress", "threads", "closed_loop")
 STATE_PARTS = ("train", "test", "heldout")
 
 
@@ -488,7 +501,7 @@ def result_arguments(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def save_round(out: Path, round_: int, args: argparse.Namespace, net: SonoNet16, states: StateSet,
-               test: dict[str, Any], heldout: dict[str, Any], report: dict[str, Any]) -> None:
+               test: dict[str, Any] | None, heldout: dict[str, Any], report: dict[str, Any]) -> None:
     """Checkpoint the run after round ``round_`` in ``out``: first the states file
     (:data:`STATES_FILE`, written under a temporary name, fsynced and renamed into place),
     then :data:`CHECKPOINT` naming it (:func:`train.checkpoint.atomic_torch_save`), then
@@ -499,6 +512,8 @@ def save_round(out: Path, round_: int, args: argparse.Namespace, net: SonoNet16,
     name = STATES_FILE.format(round=round_)
     arrays: dict[str, np.ndarray] = {}
     for part, data in zip(STATE_PARTS, (states.view(), test, heldout)):
+        if data is None:  # --volumes: no test split
+            continue
         arrays.update({f"{part}.{k}": v for k, v in state_arrays(data).items()})
     atomic_write(out / name, lambda fh: np.savez(fh, **arrays))  # streamed: no in-memory copy of the states
     atomic_torch_save({"round": round_, "args": result_arguments(args), "net_config": net.config(), "state_dict": net.state_dict(),
@@ -526,6 +541,7 @@ def load_round(out: Path, args: argparse.Namespace, parser: argparse.ArgumentPar
         arrays = {k: z[k] for k in z.files}
     checkpoint["states"] = {
         part: states_from_arrays({k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(part + ".")}, args.frame_stack)
+        if f"{part}.frames" in arrays else None  # no test states with --volumes
         for part in STATE_PARTS
     }
     return checkpoint
@@ -541,6 +557,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--code-dropout drops action codes: it needs --action-code")
     if args.augment_compression_mm and not args.augment:
         parser.error("--augment-compression-mm is part of the augmentation: it needs --augment")
+    if args.volumes and (args.extra_patients or args.extra_scans):
+        parser.error("--extra-patients and --extra-scans come from the built-in cohort: they do not go with --volumes")
     out = Path(args.out)
     resumed = load_round(out, args, parser) if args.resume else None
     init_blob = torch.load(args.init, map_location="cpu", weights_only=True) if args.init and resumed is None else None
@@ -559,9 +577,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if resumed is None:
         report: dict[str, Any] = {"args": vars(args), "rounds": []}
         t0 = time.perf_counter()
-        train_env, test_env = make_env(args, "train", extra_patients=args.extra_patients, extra_scans=args.extra_scans), make_env(args, "test")
+        train_env = make_env(args, "train", extra_patients=args.extra_patients, extra_scans=args.extra_scans)
         states = StateSet(collect_states(train_env, args.states, None, args.expert_prob, args.seed, progress, "training states"), capacity)
-        test = collect_states(test_env, args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states")
+        test = (None if args.volumes else
+                collect_states(make_env(args, "test"), args.test_states, None, args.expert_prob, args.seed + 1000, progress, "test states"))
         heldout_env = make_env(args, "train") if (args.extra_patients or args.extra_scans) else train_env
         heldout = collect_states(heldout_env, args.heldout_states, None, args.expert_prob, args.seed + 777, progress, "held-out states")
         net = SonoNet16(args.frame_stack, NUM_ACTIONS, args.width, action_code=args.action_code, coord_conv=args.coord_conv,
@@ -603,27 +622,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             "round": round_, "training_states": len(data["expert"]), "losses": losses,
             "train_seen": action_metrics(predict(net, seen["obs"]), seen),
             "train_heldout": action_metrics(predict(net, heldout["obs"]), heldout),
-            "test": action_metrics(predict(net, test["obs"]), test),
+            "test": None if test is None else action_metrics(predict(net, test["obs"]), test),
             "seconds": time.perf_counter() - t0,
         }
         report["rounds"].append(entry)
+        figures = (f"test {entry['test']['accuracy']:.3f}; near-optimal held-out {entry['train_heldout']['near_optimal']:.3f} "
+                   f"test {entry['test']['near_optimal']:.3f}; opposite test {entry['test']['opposite']:.3f}"
+                   if test is not None else f"near-optimal held-out {entry['train_heldout']['near_optimal']:.3f} (no test split)")
         print(f"round {round_}: {entry['training_states']} states; accuracy seen {entry['train_seen']['accuracy']:.3f} "
-              f"held-out {entry['train_heldout']['accuracy']:.3f} "
-              f"test {entry['test']['accuracy']:.3f}; near-optimal held-out {entry['train_heldout']['near_optimal']:.3f} "
-              f"test {entry['test']['near_optimal']:.3f}; "
-              f"opposite test {entry['test']['opposite']:.3f}", file=sys.stderr)
+              f"held-out {entry['train_heldout']['accuracy']:.3f} {figures}", file=sys.stderr)
         atomic_write_bytes(out / "supervised.json", json.dumps(report, indent=2).encode())
         save_round(out, round_, args, net, states, test, heldout, report)
     atomic_torch_save({"net_config": net.config(), "state_dict": net.state_dict(), "image_shape": list(shape),
                        "frame_stack": args.frame_stack},
                       out / "q_network.pt")
-    report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress, args.action_code,
-                                         args.frame_stack, args.robot)
-                             for split in ("test", "train")]
+    if args.closed_loop:
+        report["closed_loop"] = [closed_loop(net, args.setting, split, args.voxel_mm, shape, args.eval_max_volumes, progress, args.action_code,
+                                             args.frame_stack, args.robot, args.volumes)
+                                 for split in (("train",) if args.volumes else ("test", "train"))]
     report["seconds"] = time.perf_counter() - t0
     atomic_write_bytes(out / "supervised.json", json.dumps(report, indent=2).encode())
-    print(json.dumps({"rounds": [{k: r[k] for k in ("round", "training_states")} | {"test_accuracy": r["test"]["accuracy"]}
-                                 for r in report["rounds"]], "closed_loop": report["closed_loop"]}, indent=2))
+    print(json.dumps({"rounds": [{k: r[k] for k in ("round", "training_states")} | {"test_accuracy": r["test"] and r["test"]["accuracy"]}
+                                 for r in report["rounds"]], "closed_loop": report.get("closed_loop")}, indent=2))
     return 0
 
 
