@@ -361,3 +361,26 @@ def test_compression_augmentation_matches_the_images_of_a_pressing_probe() -> No
     assert torch.equal(Augmentation(compression_mm=0.0)(states, np.random.default_rng(3)), Augmentation()(states, np.random.default_rng(3)))
     pressed_states = Augmentation(compression_mm=5.0, code_rows=1)(states, np.random.default_rng(3))
     assert torch.equal(pressed_states[:, :, 0], states[:, :, 0]) and not torch.equal(pressed_states, Augmentation(code_rows=1)(states, np.random.default_rng(3)))
+
+
+@pytest.mark.parametrize("field, value, message", [("compression_mm", -1.0, "compression_mm must be >= 0, got -1.0"),
+                                                   ("gain", 0.8, "gain is a factor range"), ("shift", -2, "shift must be >= 0"),
+                                                   ("image_depth_mm", 0.0, "image_depth_mm must be > 0")])
+def test_augmentation_refuses_strengths_that_would_silently_do_something_else(field, value, message) -> None:
+    """A negative indentation used to be a silent no-op, a gain below 1 a swapped range."""
+    from train.augment import Augmentation
+
+    with pytest.raises(ValueError, match=message):
+        Augmentation(**{field: value})
+    Augmentation(gain=1.0, contrast=1.0, speckle=0.0, shift=0, compression_mm=0.0)  # every transform off is fine
+
+
+@pytest.mark.parametrize("flag, value, message", [("--augment-compression-mm", "-1", "--augment-compression-mm must be >= 0, got -1.0"),
+                                                  ("--imitation-states", "0", "--imitation-states must be >= 1, got 0"),
+                                                  ("--imitation-round-states", "-5", "--imitation-round-states must be >= 0")])
+def test_dqn_refuses_negative_sizes_by_flag_before_any_work(tmp_path: Path, flag: str, value: str, message: str) -> None:
+    from train.dqn import main
+
+    with pytest.raises(SystemExit, match=message):
+        main(["--preset", "smoke", "--run-dir", str(tmp_path / "run"), flag, value])
+    assert not (tmp_path / "run").exists()

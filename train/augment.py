@@ -47,6 +47,17 @@ class Augmentation:
     layer_depth_mm: float = TissueModel.layer_depth * 1e3  # the environment's tissue layer
     image_depth_mm: float = LinearProbe.depth * 1e3  # the depth the image rows span (image_depth_mm(probe))
 
+    def __post_init__(self) -> None:
+        for name in ("gain", "contrast"):
+            if not getattr(self, name) >= 1.0:
+                raise ValueError(f"augmentation {name} is a factor range [1/{name}, {name}]: it must be >= 1, got {getattr(self, name)}")
+        for name in ("speckle", "shift", "code_rows", "compression_mm"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"augmentation {name} must be >= 0, got {getattr(self, name)}")
+        for name in ("layer_depth_mm", "image_depth_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"augmentation {name} must be > 0, got {getattr(self, name)}")
+
     def __call__(self, states: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
         """Augment uint8 states ``(B, k, H, W)``; returns a new uint8 tensor."""
         if states.dtype != torch.uint8 or states.ndim != 4:

@@ -785,10 +785,11 @@ def train(cfg: Config) -> dict[str, Any]:
     """Run (or resume) Algorithm 1; returns the summary also written to ``summary.json``."""
     from torch.utils.tensorboard import SummaryWriter
 
-    for name in ("n_step", "curve_volumes", "batch_size", "train_frequency"):
+    for name in ("n_step", "curve_volumes", "batch_size", "train_frequency", "imitation_states", "imitation_epochs"):
         if getattr(cfg, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    for name in ("extra_patients", "extra_scans", "curve_interval"):
+    for name in ("extra_patients", "extra_scans", "curve_interval", "augment_compression_mm", "imitation_extra_patients",
+                 "imitation_compression_mm", "imitation_rounds", "imitation_round_states", "imitation_round_epochs", "imitation_test_states"):
         if getattr(cfg, name) < 0:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
     if not 0.0 <= cfg.demo_epsilon <= 1.0:

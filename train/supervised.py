@@ -555,6 +555,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     use_headless_gl()  # before mujoco is first imported (--robot iiwa); a user's MUJOCO_GL stays
     if args.code_dropout and not args.action_code:
         parser.error("--code-dropout drops action codes: it needs --action-code")
+    if args.augment_compression_mm < 0:
+        parser.error(f"--augment-compression-mm is an indentation depth: it must be >= 0, got {args.augment_compression_mm}")
     if args.augment_compression_mm and not args.augment:
         parser.error("--augment-compression-mm is part of the augmentation: it needs --augment")
     if args.volumes and (args.extra_patients or args.extra_scans):
