@@ -83,8 +83,8 @@ class Config:
     """Every knob of a run; defaults are the paper's values (Sec. III-C, IV-B)."""
 
     # -- experiment
-    preset: str = _arg("paper", "paper: the full schedule; quick: DAgger imitation + a short RL phase, about 1 h on 2 CPU cores; "
-                       "smoke: < 2 min", choices=("paper", "quick", "smoke"))
+    preset: str = _arg("paper", "paper: the full schedule; hour: DAgger imitation + 10k RL updates, about 1 h on 2 CPU cores; "
+                       "quick: the same with 2k RL updates, about 30 min; smoke: < 2 min", choices=("paper", "hour", "quick", "smoke"))
     robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
     setting: str = _arg("intra", "cohort split", choices=("intra", "inter"))
     conf: bool = _arg(False, "confidence-aware reward (SonoRL w/ conf)")
@@ -189,7 +189,7 @@ class Config:
 #: Overrides of the reduced presets (explicit flags override these in turn).
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # About 1 h on 2 CPU cores: 64x64 images, half-width SonoNet (240k parameters) reading
+    # About 30 min on 2 CPU cores: 64x64 images, half-width SonoNet (240k parameters) reading
     # 16 frames that carry their moves, 1 mm cohort voxels; the Q-network starts from a
     # DAgger imitator (phase 0, 45 deg turn labels), then 500 DQfD updates on 5k
     # demonstrations and 20k interaction steps (2k training steps) of RL at small learning
@@ -210,6 +210,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         checkpoint_interval=150, log_interval=5, eval_episodes=2, test_eval_volumes=1,
     ),
 }
+# About 1 h on 2 CPU cores: the quick preset with 5x its RL phase (100k interaction steps,
+# 10k training steps, the schedules stretched alike); RL goes on improving on the
+# imitator there (docs/training.md, "Phase 0 in the trainer").
+PRESETS["hour"] = {**PRESETS["quick"], "iterations": 10_000, "eps_decay_steps": 50_000, "lr_boundaries": (3_500, 7_000, 9_000)}
 
 
 def build_parser() -> argparse.ArgumentParser:
