@@ -13,6 +13,18 @@ from sono_mj.volume import Volume
 PLUS_PATH = Path(__file__).resolve().parents[1] / "data" / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
 
 
+@pytest.fixture
+def one_torch_thread():
+    """torch on one thread for the test (tiny networks: far less CPU on a busy machine;
+    the thread count is process-wide, so it is restored afterwards)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def phantom() -> Volume:
     return make_phantom(voxel_mm=1.0, seed=0)

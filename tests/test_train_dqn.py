@@ -32,12 +32,7 @@ def phantom_file(tmp_path_factory) -> str:
     return str(save_volume(phantom_volumes(1)[0], tmp_path_factory.mktemp("phantom") / "phantom.npz"))
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def toy_config(run_dir: Path, **overrides) -> Config:

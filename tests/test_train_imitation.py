@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import train.supervised as sup
-from train.dqn import IMITATION_DIR, PRESETS, imitation_argv, main, resolve_config
+from train.dqn import IMITATION_DIR, PRESETS, build_parser, imitation_argv, main, resolve_config
 
 
 @pytest.fixture(scope="module")
@@ -24,12 +24,7 @@ def phantom_file(tmp_path_factory) -> str:
     return str(save_volume(phantom_volumes(1, voxel_mm=2.0)[0], tmp_path_factory.mktemp("phantom") / "phantom.npz"))
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _flags(volume: str, run: Path) -> list[str]:
@@ -70,9 +65,7 @@ def test_imitation_run_is_the_composition_and_resumes_from_inside_the_imitation(
 
     # the same by hand: train.supervised, then train.dqn --init-network on its network
     by_hand = tmp_path / "by-hand"
-    cfg = resolve_config({"preset": "smoke", "volumes": (phantom_file,), "threads": 1, "progress": False, "turn_round_deg": 45.0,
-                          "imitation_states": 40, "imitation_epochs": 1, "imitation_rounds": 1, "imitation_round_states": 16,
-                          "imitation_round_epochs": 1, "imitation_extra_patients": 0})
+    cfg = resolve_config(vars(build_parser().parse_args(_flags(phantom_file, whole))))  # the same flags as the run
     assert sup.main(imitation_argv(cfg, by_hand / "imitator")) == 0
     assert _same(imitator, _weights(by_hand / "imitator" / "q_network.pt"))
     flags = _flags(phantom_file, by_hand / "rl")

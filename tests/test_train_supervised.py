@@ -290,15 +290,13 @@ def test_compression_augmentation_needs_augment_and_reaches_the_classifier(monke
     assert seen == [5.0]
 
 
-def test_own_volumes_train_without_a_test_split_and_the_closed_loop_runs_on_them(tmp_path, monkeypatch, request) -> None:
+def test_own_volumes_train_without_a_test_split_and_the_closed_loop_runs_on_them(tmp_path, monkeypatch, one_torch_thread) -> None:
     """``--volumes``: states come from the files (not the cohort), no test states are
     collected or scored, and the closed loop evaluates the training split of those files
     only; ``--no-closed-loop`` skips it."""
     import train.supervised as sup
     from sono_mj.volume import save_volume
 
-    threads = torch.get_num_threads()
-    request.addfinalizer(lambda: torch.set_num_threads(threads))
     path = str(save_volume(phantom_volumes(1, voxel_mm=2.0)[0], tmp_path / "phantom.npz"))
     made, evaluated = [], []
     real_make_env = sup.make_env

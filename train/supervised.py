@@ -45,8 +45,8 @@ its stacked size). The run directory ``--out`` holds:
 
 ``--volumes FILE...`` trains on one's own volumes instead of the built-in cohort: there
 is no test split then, so no test states and the closed loop runs on those volumes.
-``--no-closed-loop`` ends with the network (``train.dqn --imitation`` runs this command so
-as the start of its Q-network and evaluates the result itself).
+``--no-closed-loop`` ends with the network: ``train.dqn --imitation`` runs this command
+to start its Q-network and evaluates the result itself.
 
 A killed run loses at most the round it was in: ``--resume`` with the same arguments
 (and ``--out``) continues after the checkpointed round and ends with the network and
