@@ -107,11 +107,13 @@ def test_clashing_options_are_refused_before_any_work(tmp_path: Path, phantom_fi
     assert not (run / IMITATION_DIR).exists()
 
 
-def test_hour_preset_is_the_quick_preset_with_five_times_its_rl_phase() -> None:
-    """The run docs/training.md measured (82 % of 72 cases on seed 0): the quick preset's
-    imitation and DQfD start, 10k training steps with the schedules stretched 5x."""
-    quick, hour = (resolve_config({"preset": name}) for name in ("quick", "hour"))
-    differ = {f: (getattr(quick, f), getattr(hour, f)) for f in vars(quick) if getattr(quick, f) != getattr(hour, f)}
-    assert differ == {"preset": ("quick", "hour"), "iterations": (2_000, 10_000), "eps_decay_steps": (10_000, 50_000),
-                      "lr_boundaries": ((700, 1_400, 1_800), (3_500, 7_000, 9_000))}
-    assert hour.imitation and hour.expert_labels and hour.lr_values == (1e-4, 1e-4, 5e-5, 2.5e-5)
+@pytest.mark.parametrize(("name", "factor"), [("hour", 5), ("long", 10)])
+def test_hour_and_long_presets_are_the_quick_preset_with_a_longer_rl_phase(name: str, factor: int) -> None:
+    """The runs docs/training.md measured: the quick preset's imitation and DQfD start, then
+    5x (hour) or 10x (long) its training steps with the schedules stretched alike."""
+    quick, longer = (resolve_config({"preset": p}) for p in ("quick", name))
+    differ = {f: (getattr(quick, f), getattr(longer, f)) for f in vars(quick) if getattr(quick, f) != getattr(longer, f)}
+    assert differ == {"preset": ("quick", name), "iterations": (2_000, 2_000 * factor),
+                      "eps_decay_steps": (10_000, 10_000 * factor),
+                      "lr_boundaries": ((700, 1_400, 1_800), tuple(b * factor for b in (700, 1_400, 1_800)))}
+    assert longer.imitation and longer.expert_labels and longer.lr_values == (1e-4, 1e-4, 5e-5, 2.5e-5)
