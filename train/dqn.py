@@ -83,7 +83,7 @@ class Config:
     """Every knob of a run; defaults are the paper's values (Sec. III-C, IV-B)."""
 
     # -- experiment
-    preset: str = _arg("paper", "paper: the full schedule; long: DAgger imitation + 20k RL updates, about 2 h on 2 CPU cores; "
+    preset: str = _arg("paper", "paper: the full schedule; long: DAgger imitation + 20k RL updates, about 1.5 h on 2 CPU cores; "
                        "hour: the same with 10k RL updates, about 1 h; quick: with 2k, about 30 min; smoke: < 2 min",
                        choices=("paper", "long", "hour", "quick", "smoke"))
     robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
@@ -215,7 +215,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 # 10k training steps, the schedules stretched alike); RL goes on improving on the
 # imitator there (docs/training.md, "Phase 0 in the trainer").
 PRESETS["hour"] = {**PRESETS["quick"], "iterations": 10_000, "eps_decay_steps": 50_000, "lr_boundaries": (3_500, 7_000, 9_000)}
-# About 2 h on 2 CPU cores: 10x the quick preset's RL phase (200k interaction steps, 20k
+# About 1.5 h on 2 CPU cores: 10x the quick preset's RL phase (200k interaction steps, 20k
 # training steps, the schedules stretched alike), where the hour preset's curve had not
 # flattened yet (docs/training.md, "The long preset").
 PRESETS["long"] = {**PRESETS["quick"], "iterations": 20_000, "eps_decay_steps": 100_000, "lr_boundaries": (7_000, 14_000, 18_000)}
