@@ -49,16 +49,21 @@ def main() -> int:
             ax.plot([x], [100 * y], "*", color=color, ms=12)
             ax.annotate(f"{100 * y:.0f} % ({n} cases)", (x, 100 * y), textcoords="offset points", xytext=(-30, 8), fontsize=8, color=color)
     ax.set_xlabel("interaction steps (RL phase)")
-    ax.set_ylabel("success (< 10 mm, < 10 deg) %")
     ax.set_ylim(-2, 102)
-    ax.grid(alpha=0.3)
-    ax.set_title(args.title, fontsize=10)
-    ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out)
-    print(f"wrote {args.out}")
+    save_success_figure(fig, ax, args.title, args.out, legend_loc="upper left")
     return 0
+
+
+def save_success_figure(fig, ax, title: str, out: str, legend_loc: str) -> None:
+    """The success axis, grid, title and legend of the docs' learning figures; writes ``out``."""
+    ax.set_ylabel("success (< 10 mm, < 10 deg) %")
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc=legend_loc)
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

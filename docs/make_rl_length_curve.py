@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from docs.make_learning_curves import save_success_figure  # noqa: E402
 from eval.metrics import success_interval  # noqa: E402
 
 
@@ -78,16 +79,9 @@ def main() -> int:
     ax.axhline(args.paper, color="C3", ls=":", label=f"paper ({args.paper:.0f} %, 160k updates)")
     ax.axhline(args.goal, color="C2", ls="--", alpha=0.7, label=f"goal ({args.goal:.0f} %)")
     ax.set_xlabel("RL training steps after the imitator (10 interaction steps each)")
-    ax.set_ylabel("success (< 10 mm, < 10 deg) %")
     ax.set_ylim(40, 100)
     ax.set_xlim(right=ax.get_xlim()[1] * 1.12)  # room for the last labels
-    ax.grid(alpha=0.3)
-    ax.set_title(args.title, fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out)
-    print(f"wrote {args.out}")
+    save_success_figure(fig, ax, args.title, args.out, legend_loc="lower right")
     return 0
 
 
