@@ -101,8 +101,9 @@ def summarise(states: list[dict[str, float]]) -> dict[str, float]:
 
 
 def report(states: list[dict[str, float]], episodes: list[dict[str, float]]) -> dict[str, Any]:
-    near = [s for s in states if s["d_mm"] < NEAR_MM and s["theta_deg"] < NEAR_DEG]
-    far = [s for s in states if not (s["d_mm"] < NEAR_MM and s["theta_deg"] < NEAR_DEG)]
+    is_near = [s["d_mm"] < NEAR_MM and s["theta_deg"] < NEAR_DEG for s in states]
+    near = [s for s, n in zip(states, is_near) if n]
+    far = [s for s, n in zip(states, is_near) if not n]
     c_start = np.array([e["c_start"] for e in episodes])
     c_goal = np.array([e["c_goal"] for e in episodes])
     return {"all": summarise(states), "near_goal": summarise(near), "far": summarise(far), "episodes": len(episodes),
