@@ -27,7 +27,8 @@ at 5-10 N indents the skin and fat), ``D = 30 mm`` (skin, fat and muscle above t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -62,6 +63,23 @@ class TissueModel:
                 f"TissueModel needs stiffness > 0 (N/m), layer_depth > 0 (m), min_force >= 0 (N) and "
                 f"0 < max_strain < 1, got {self.stiffness}, {self.layer_depth}, {self.min_force}, {self.max_strain}"
             )
+
+    @classmethod
+    def from_options(cls, options: TissueModel | Mapping[str, float] | None) -> TissueModel:
+        """The model itself, the defaults (None), or one built from a mapping of its fields
+        (a backend option given as JSON on a command line)."""
+        if options is None or isinstance(options, TissueModel):
+            return options or cls()
+        if not isinstance(options, Mapping):
+            raise ConfigurationError(f"tissue must be a TissueModel or a mapping of its fields, got {options!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ConfigurationError(f"tissue: unknown field(s) {unknown}; TissueModel has {sorted(known)}")
+        try:
+            return cls(**{k: float(v) for k, v in options.items()})
+        except (TypeError, ValueError) as err:
+            raise ConfigurationError(f"tissue: every field must be a number, got {dict(options)!r}") from err
 
     def indentation(self, force: float) -> float:
         """``delta = min(max(F, 0) / k, max_strain D)`` (m)."""

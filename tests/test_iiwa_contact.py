@@ -31,6 +31,23 @@ def test_compression_map_is_the_documented_piecewise_linear_depth():
         TissueModel(stiffness=0.0)
 
 
+
+def test_tissue_option_from_a_command_line_mapping():
+    """``--robot-option 'tissue={"stiffness": 3000}'`` reaches the backend's tissue model;
+    unknown or non-numeric fields are refused by name."""
+    from sono_mj.backends import make_backend
+
+    backend = make_backend("iiwa", tissue={"stiffness": 3000, "layer_depth": 0.02})
+    assert backend.tissue == TissueModel(stiffness=3000.0, layer_depth=0.02)
+    assert backend.nominal_contact()["indentation_mm"] == pytest.approx(5.0 / 3000.0 * 1e3)
+    assert TissueModel.from_options(None) == TissueModel()
+    with pytest.raises(ConfigurationError, match="stifness"):
+        TissueModel.from_options({"stifness": 3000})
+    with pytest.raises(ConfigurationError, match="number"):
+        TissueModel.from_options({"stiffness": "hard"})
+    with pytest.raises(ConfigurationError, match="mapping"):
+        TissueModel.from_options(3000.0)  # type: ignore[arg-type]
+
 def test_compressed_image_samples_the_volume_at_the_remapped_depths():
     """On a volume linear in x, y, z (trilinear interpolation exact) the compressed image is
     the linear function at p + y y_P + z'(z) z_P, computed here directly."""

@@ -84,7 +84,7 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, NamedTuple, Sequence
 
 import mujoco
 import numpy as np
@@ -267,7 +267,8 @@ class IiwaBackend:
         press_force: pressing force (N) along the inward skin normal; None: the scene
             options' (5 N).
         tissue: the tissue model under the probe (indentation, compression depth, the force
-            below which contact is lost), :class:`sono_mj.compression.TissueModel`.
+            below which contact is lost), :class:`sono_mj.compression.TissueModel` or a mapping
+            of its fields (``--robot-option 'tissue={"stiffness": 3000}'``).
         force_limit: contact force (N) above which ``info["cost"]`` counts the excess.
         tilt_limit_deg: probe tilt against the skin normal (deg) above which the cost counts
             the excess (the task's 30 deg).
@@ -301,7 +302,7 @@ class IiwaBackend:
         air_speed_fraction: float = 0.5,
         config_iterations: int = 100,
         press_force: float | None = None,
-        tissue: TissueModel | None = None,
+        tissue: TissueModel | Mapping[str, float] | None = None,
         force_limit: float = 10.0,
         tilt_limit_deg: float = 30.0,
         probe_contact: str | None = None,
@@ -318,7 +319,7 @@ class IiwaBackend:
             self.options = replace(self.options, press_force=self._check_force(press_force))
         if probe_contact is not None:  # SceneOptions checks the value
             self.options = replace(self.options, probe_contact=probe_contact)
-        self.tissue = tissue or TissueModel()
+        self.tissue = TissueModel.from_options(tissue)
         if not (force_limit > 0 and 0 < tilt_limit_deg < 180):
             raise ConfigurationError(f"force_limit (N) and tilt_limit_deg must be positive, got {force_limit}, {tilt_limit_deg}")
         self.force_limit, self.tilt_limit_deg = float(force_limit), float(tilt_limit_deg)
