@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import train.supervised as sup
-from train.dqn import IMITATION_DIR, PRESETS, build_parser, imitation_argv, main, resolve_config
+from train.dqn import IMITATION_DIR, PRESETS, build_parser, env_kwargs, imitation_argv, main, resolve_config
 
 
 @pytest.fixture(scope="module")
@@ -117,3 +117,13 @@ def test_hour_and_long_presets_are_the_quick_preset_with_a_longer_rl_phase(name:
                       "eps_decay_steps": (10_000, 10_000 * factor),
                       "lr_boundaries": ((700, 1_400, 1_800), tuple(b * factor for b in (700, 1_400, 1_800)))}
     assert longer.imitation and longer.expert_labels and longer.lr_values == (1e-4, 1e-4, 5e-5, 2.5e-5)
+
+
+def test_fast_preset_is_the_hour_preset_with_phase_0s_fresh_patients_in_rl() -> None:
+    """The recipe docs/training.md measured on both splits: the hour preset, and the 60 fresh
+    generated patients phase 0 trains on also in the RL phase's environments."""
+    hour, fast = (resolve_config({"preset": p}) for p in ("hour", "fast"))
+    differ = {f: (getattr(hour, f), getattr(fast, f)) for f in vars(hour) if getattr(hour, f) != getattr(fast, f)}
+    assert differ == {"preset": ("hour", "fast"), "extra_patients": (0, 60)}
+    assert fast.imitation_extra_patients == 60
+    assert env_kwargs(fast, "train")["extra_patients"] == 60 and "extra_patients" not in env_kwargs(hour, "train")

@@ -84,8 +84,9 @@ class Config:
 
     # -- experiment
     preset: str = _arg("paper", "paper: the full schedule; long: DAgger imitation + 20k RL updates, about 1.5 h on 2 CPU cores; "
-                       "hour: the same with 10k RL updates, about 1 h; quick: with 2k, about 30 min; smoke: < 2 min",
-                       choices=("paper", "long", "hour", "quick", "smoke"))
+                       "hour: the same with 10k RL updates, about 1 h; fast: hour with phase 0's fresh patients in RL too; "
+                       "quick: with 2k RL updates, about 30 min; smoke: < 2 min",
+                       choices=("paper", "long", "hour", "fast", "quick", "smoke"))
     robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
     setting: str = _arg("intra", "cohort split", choices=("intra", "inter"))
     conf: bool = _arg(False, "confidence-aware reward (SonoRL w/ conf)")
@@ -219,6 +220,11 @@ PRESETS["hour"] = {**PRESETS["quick"], "iterations": 10_000, "eps_decay_steps": 
 # training steps, the schedules stretched alike), where the hour preset's curve had not
 # flattened yet (docs/training.md, "The long preset").
 PRESETS["long"] = {**PRESETS["quick"], "iterations": 20_000, "eps_decay_steps": 100_000, "lr_boundaries": (7_000, 14_000, 18_000)}
+# About 1 h on 2 CPU cores: the hour preset with phase 0's 60 fresh generated patients in the
+# RL phase too (never a test subject): RL then stops learning the inter-patient split's few
+# training subjects by heart (docs/training.md, "The inter-patient split"); on the intra split
+# it neither helps nor costs.
+PRESETS["fast"] = {**PRESETS["hour"], "extra_patients": 60}  # as many as phase 0 trains on (imitation_extra_patients)
 
 
 def build_parser() -> argparse.ArgumentParser:
