@@ -363,6 +363,26 @@ def test_compression_augmentation_matches_the_images_of_a_pressing_probe() -> No
     assert torch.equal(pressed_states[:, :, 0], states[:, :, 0]) and not torch.equal(pressed_states, Augmentation(code_rows=1)(states, np.random.default_rng(3)))
 
 
+def test_compression_flag_alone_augments_the_learner_with_the_press_only() -> None:
+    """``train.dqn --augment-compression-mm 5`` without ``--augment``: the learner's states are
+    pressed as ``compress_rows`` presses them (the same indentations drawn) and nothing else
+    changes (no gain, contrast, speckle or shift); the code row is kept; no flag, no augmentation."""
+    from train.augment import compress_rows
+    from train.dqn import learner_augmentation, resolve_config
+
+    assert learner_augmentation(resolve_config({"preset": "quick"})) is None
+    augmentation = learner_augmentation(resolve_config({"preset": "quick", "augment_compression_mm": 5.0}))
+    states = torch.randint(1, 255, (6, 4, 17, 12), dtype=torch.uint8)
+    got = augmentation(states, np.random.default_rng(4))
+    rng = np.random.default_rng(4)
+    rng.uniform(size=12)  # the unit gains and contrasts still draw their 2 x 6 numbers first
+    indentation = rng.uniform(0.0, 5.0, size=6)
+    want = compress_rows(states[:, :, 1:].float() / 255.0, indentation, 30.0, 80.0).mul(255.0).round().clamp(0, 255).to(torch.uint8)
+    assert torch.equal(got[:, :, 0], states[:, :, 0])
+    assert torch.equal(got[:, :, 1:], want) and not torch.equal(got, states)
+    full = learner_augmentation(resolve_config({"preset": "quick", "augment": True, "augment_compression_mm": 5.0}))
+    assert (full.gain, full.speckle, full.compression_mm) == (1.25, 0.15, 5.0)
+
 @pytest.mark.parametrize("field, value, message", [("compression_mm", -1.0, "compression_mm must be >= 0, got -1.0"),
                                                    ("gain", 0.8, "gain is a factor range"), ("shift", -2, "shift must be >= 0"),
                                                    ("image_depth_mm", 0.0, "image_depth_mm must be > 0")])

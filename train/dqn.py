@@ -162,8 +162,9 @@ class Config:
     expert_labels: bool = _arg(False, "the expert's action at every agent state supervises the large-margin term during RL (DAgger-style)")
     expert_label_weight: float = _arg(1.0, "weight of the large-margin term on expert labels during RL")
     augment: bool = _arg(False, "augment sampled states: gain, contrast, speckle re-draw, small shifts (train/augment.py)")
-    augment_compression_mm: float = _arg(0.0, "with --augment, also press the tissue by an indentation ~ U(0, this) mm "
-                                         "(train.augment.compress_rows: the arm's 5 N press indents 3.3 mm; 0: off)")
+    augment_compression_mm: float = _arg(0.0, "press the tissue of sampled states by an indentation ~ U(0, this) mm "
+                                         "(train.augment.compress_rows: the arm's 5 N press indents 3.3 mm; 0: off); "
+                                         "alone the only transform, with --augment beside the others")
     extra_patients: int = _arg(0, "fresh virtual patients from the cohort generator beside the training volumes (never a test subject)")
     extra_scans: int = _arg(0, "further scans of each training subject beside the training volumes (never a test volume)")
     # -- learning curves on the test split (never used to pick a checkpoint)
@@ -796,6 +797,23 @@ def _progress(total: int, initial: int, desc: str, enabled: bool, unit: str = "s
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, smoothing=0.05)
 
 
+def learner_augmentation(cfg: Config) -> Any:
+    """The :class:`train.augment.Augmentation` of the learner's sampled states (None: none).
+
+    ``--augment``: gain, contrast, speckle re-draw and shifts, and the press of
+    ``--augment-compression-mm`` if given; that flag alone: only the press, so that a
+    network trained with ``robot="none"`` also learns the images of the arm's 5 N press
+    (3.3 mm) and nothing else about its inputs changes.
+    """
+    if not (cfg.augment or cfg.augment_compression_mm > 0):
+        return None
+    from train.augment import Augmentation, image_depth_mm
+
+    press_only = {} if cfg.augment else dict(gain=1.0, contrast=1.0, speckle=0.0, shift=0)
+    return Augmentation(code_rows=int(cfg.action_code), compression_mm=cfg.augment_compression_mm,
+                        image_depth_mm=image_depth_mm(cfg.probe), **press_only)
+
+
 def train(cfg: Config) -> dict[str, Any]:
     """Run (or resume) Algorithm 1; returns the summary also written to ``summary.json``."""
     from torch.utils.tensorboard import SummaryWriter
@@ -853,13 +871,8 @@ def train(cfg: Config) -> dict[str, Any]:
     replay = ReplayMemory(cfg.buffer_size, frame_shape, cfg.frame_stack, envs.num_envs, seed=cfg.seed)
     act_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([2, cfg.seed])))
     aug_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, cfg.seed])))
-    augment = None
-    if cfg.augment:
-        from train.augment import Augmentation, image_depth_mm
-
-        augmentation = Augmentation(code_rows=int(cfg.action_code), compression_mm=cfg.augment_compression_mm,
-                                    image_depth_mm=image_depth_mm(cfg.probe))
-        augment = lambda x: augmentation(x.cpu(), aug_rng).to(device)  # noqa: E731
+    augmentation = learner_augmentation(cfg)
+    augment = None if augmentation is None else (lambda x: augmentation(x.cpu(), aug_rng).to(device))  # noqa: E731
     lr_at = paper_lr_schedule(cfg.lr_boundaries, cfg.lr_values)
     policy = GreedyQPolicy(q_net, device)
     c = {"phase": "demos", "demo_steps": 0, "pretrain_steps": 0, "global_step": 0, "train_steps": 0,
