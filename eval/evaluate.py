@@ -372,7 +372,8 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
 
 def merged_table(tables: Sequence[dict[str, Any]], paper_reference: bool = True) -> str:
     """The paper's Table I layout from several ``table.json`` contents (e.g. the intra-
-    and inter-patient evaluations, each with its own checkpoints): one block per setting."""
+    and inter-patient evaluations, each with its own checkpoints, with robot none and with the
+    iiwa): one block per setting, its tables in the order given, then the paper's rows once."""
     lines = [
         "# Probe navigation towards the standard plane (Table I)",
         "",
@@ -384,14 +385,16 @@ def merged_table(tables: Sequence[dict[str, Any]], paper_reference: bool = True)
     ]
     if paper_reference:
         lines.append(_paper_row(*INTRA_OBSERVER).replace("| ", "| -- | ", 1))
-    for table in tables:
-        p = table["protocol"]
-        where = f"{p['setting']} ({p['cases']} cases, robot {p['robot']})"
-        for row in table["rows"]:
-            lines.append(_row_cells(row["label"], row["summary"], prefix=[where]))
+    settings = list(dict.fromkeys(t["protocol"]["setting"] for t in tables))  # in the order given
+    for setting in settings:  # e.g. its robot-none and iiwa evaluations, then the paper's rows once
+        for table in (t for t in tables if t["protocol"]["setting"] == setting):
+            p = table["protocol"]
+            where = f"{setting} ({p['cases']} cases, robot {p['robot']})"
+            for row in table["rows"]:
+                lines.append(_row_cells(row["label"], row["summary"], prefix=[where]))
         if paper_reference:
-            for entry in PAPER_TABLE.get(p["setting"], []):
-                lines.append(_paper_row(*entry).replace("| ", f"| {p['setting']} | ", 1))
+            for entry in PAPER_TABLE.get(setting, []):
+                lines.append(_paper_row(*entry).replace("| ", f"| {setting} | ", 1))
     sources = ", ".join(sorted({t["protocol"]["data"] for t in tables}))
     lines += ["", f"Data: {sources}. Rows marked (paper): Li et al., ICRA 2021, real volumes, no robot."]
     return "\n".join(lines) + "\n"

@@ -442,8 +442,17 @@ def test_merge_puts_settings_in_one_table(baseline_eval, tmp_path):
     write_outputs(baseline_eval, tmp_path / "b")
     assert ev.main(["--merge", str(tmp_path / "a"), str(tmp_path / "b" / "table.json"), "--out", str(tmp_path / "m")]) == 0
     text = (tmp_path / "m" / "table.md").read_text()
-    assert text.count("| Expert (oracle) |") == 2 and text.count("SonoRL w/ conf (paper)") == 2
+    # two evaluations of one setting (say robot none and the iiwa): both blocks, the paper's rows once, after them
+    assert text.count("| Expert (oracle) |") == 2 and text.count("SonoRL w/ conf (paper)") == 1
+    assert text.rindex("| Expert (oracle) |") < text.index("SonoRL w/ conf (paper)")
     assert len(json.loads((tmp_path / "m" / "table.json").read_text())["tables"]) == 2
+    other = json.loads((tmp_path / "a" / "table.json").read_text())
+    other["protocol"]["setting"] = "inter" if other["protocol"]["setting"] == "intra" else "intra"
+    (tmp_path / "c.json").write_text(json.dumps(other))
+    assert ev.main(["--merge", str(tmp_path / "a"), str(tmp_path / "c.json"), str(tmp_path / "b"), "--out", str(tmp_path / "n")]) == 0
+    text = (tmp_path / "n" / "table.md").read_text()
+    assert text.count("SonoRL w/ conf (paper)") == 2 and text.index(f"| {other['protocol']['setting']} (") > text.rindex(
+        f"| {json.loads((tmp_path / 'a' / 'table.json').read_text())['protocol']['setting']} (")
 
 
 def test_confidence_change_is_reported_when_computed(volumes):
