@@ -68,8 +68,10 @@ class TissueModel:
     def from_options(cls, options: TissueModel | Mapping[str, float] | None) -> TissueModel:
         """The model itself, the defaults (None), or one built from a mapping of its fields
         (a backend option given as JSON on a command line)."""
-        if options is None or isinstance(options, TissueModel):
-            return options or cls()
+        if options is None:
+            return cls()
+        if isinstance(options, TissueModel):
+            return options
         if not isinstance(options, Mapping):
             raise ConfigurationError(f"tissue must be a TissueModel or a mapping of its fields, got {options!r}")
         known = {f.name for f in fields(cls)}
