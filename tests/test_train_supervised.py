@@ -269,25 +269,28 @@ def test_robot_flag_images_the_states_at_the_arms_pose_and_evaluates_with_it(mon
     assert seen["robot"] == "iiwa"
 
 
-def test_compression_augmentation_needs_augment_and_reaches_the_classifier(monkeypatch, capsys) -> None:
+@pytest.mark.parametrize("augment", [False, True])
+def test_compression_reaches_the_classifier_alone_as_the_press_only_or_with_the_rest(monkeypatch, augment) -> None:
+    """``--augment-compression-mm`` alone presses the classifier's states and changes nothing
+    else, as ``train.dqn``'s flag does (the same rule, ``train.augment.training_augmentation``);
+    with ``--augment`` the press joins gain, contrast, speckle and shifts."""
     import train.augment
-    from train.supervised import main
+    from train.dqn import learner_augmentation, resolve_config
 
-    with pytest.raises(SystemExit):
-        main(["--augment-compression-mm", "5", "--out", "unused"])
-    assert "--augment-compression-mm is part of the augmentation: it needs --augment" in capsys.readouterr().err
     seen = []
     real = train.augment.Augmentation
 
     def recording(*args, **kwargs):
-        seen.append(kwargs.get("compression_mm"))
-        return real(*args, **kwargs)
+        seen.append(real(*args, **kwargs))
+        return seen[-1]
 
     monkeypatch.setattr(train.augment, "Augmentation", recording)
     data = {"obs": np.zeros((8, 4, 16, 16), np.uint8), "expert": np.zeros(8, np.int64), "goal_in_probe": np.zeros((8, 7), np.float32)}
-    train_classifier(SonoNet16(4, 10, 0.25), data, epochs=1, lr=1e-3, batch_size=4, seed=0, progress=False, augment=True,
-                     compression_mm=5.0)
-    assert seen == [5.0]
+    train_classifier(SonoNet16(4, 10, 0.25), data, epochs=1, lr=1e-3, batch_size=4, seed=0, progress=False, augment=augment,
+                     code_rows=1, compression_mm=5.0)
+    assert len(seen) == 1 and seen[0].compression_mm == 5.0
+    assert (seen[0].gain, seen[0].speckle, seen[0].shift) == ((1.25, 0.15, 2) if augment else (1.0, 0.0, 0))
+    assert seen[0] == learner_augmentation(resolve_config({"preset": "quick", "augment": augment, "augment_compression_mm": 5.0}))
 
 
 def test_own_volumes_train_without_a_test_split_and_the_closed_loop_runs_on_them(tmp_path, monkeypatch, one_torch_thread) -> None:

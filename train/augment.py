@@ -96,6 +96,20 @@ def image_depth_mm(probe: str) -> float:
     return float(geometries[probe]().depth * 1e3)
 
 
+def training_augmentation(augment: bool, compression_mm: float, code_rows: int = 0, probe: str = "linear") -> Augmentation | None:
+    """The augmentation a trainer applies to its sampled states (None: none).
+
+    ``augment``: gain, contrast, speckle re-draw and shifts, plus the press of up to
+    ``compression_mm`` if it is > 0; ``compression_mm`` alone: only the press, so that a
+    network trained without the arm also learns the images of its 5 N press (3.3 mm) and
+    nothing else about its inputs changes. One rule for ``train.dqn`` and ``train.supervised``.
+    """
+    if not (augment or compression_mm > 0):
+        return None
+    press_only = {} if augment else dict(gain=1.0, contrast=1.0, speckle=0.0, shift=0)
+    return Augmentation(code_rows=code_rows, compression_mm=compression_mm, image_depth_mm=image_depth_mm(probe), **press_only)
+
+
 def compress_rows(images: torch.Tensor, indentation_mm: np.ndarray, layer_depth_mm: float, image_depth_mm: float) -> torch.Tensor:
     """Images ``(B, k, H, W)`` (rows = depth, row ``r`` at ``z = (r + 1/2) D_img / H``) as a
     probe pressing state ``i`` by ``indentation_mm[i]`` would show them: row ``r`` takes the

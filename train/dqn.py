@@ -798,20 +798,12 @@ def _progress(total: int, initial: int, desc: str, enabled: bool, unit: str = "s
 
 
 def learner_augmentation(cfg: Config) -> Any:
-    """The :class:`train.augment.Augmentation` of the learner's sampled states (None: none).
+    """The :class:`train.augment.Augmentation` of the learner's sampled states (None: none):
+    :func:`train.augment.training_augmentation` of ``--augment`` and ``--augment-compression-mm``
+    (that flag alone: only the press)."""
+    from train.augment import training_augmentation
 
-    ``--augment``: gain, contrast, speckle re-draw and shifts, and the press of
-    ``--augment-compression-mm`` if given; that flag alone: only the press, so that a
-    network trained with ``robot="none"`` also learns the images of the arm's 5 N press
-    (3.3 mm) and nothing else about its inputs changes.
-    """
-    if not (cfg.augment or cfg.augment_compression_mm > 0):
-        return None
-    from train.augment import Augmentation, image_depth_mm
-
-    press_only = {} if cfg.augment else dict(gain=1.0, contrast=1.0, speckle=0.0, shift=0)
-    return Augmentation(code_rows=int(cfg.action_code), compression_mm=cfg.augment_compression_mm,
-                        image_depth_mm=image_depth_mm(cfg.probe), **press_only)
+    return training_augmentation(cfg.augment, cfg.augment_compression_mm, int(cfg.action_code), cfg.probe)
 
 
 def train(cfg: Config) -> dict[str, Any]:

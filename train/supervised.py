@@ -344,17 +344,17 @@ def train_classifier(net: torch.nn.Module, data: dict[str, Any], epochs: int, lr
                      seed: int, progress: bool = True, augment: bool = False, code_rows: int = 0,
                      labels: np.ndarray | None = None, aux_weight: float = 0.0, code_dropout: float = 0.0,
                      compression_mm: float = 0.0) -> list[float]:
-    """Cross-entropy on ``labels`` (default: the expert's actions; ``augment``:
-    :class:`train.augment.Augmentation` on every batch, with the tissue pressed by up to
-    ``compression_mm``, :func:`train.augment.compress_rows`; ``code_dropout``: the action codes
+    """Cross-entropy on ``labels`` (default: the expert's actions; ``augment`` and
+    ``compression_mm``: :func:`train.augment.training_augmentation` on every batch, the
+    tissue pressed by up to ``compression_mm``, alone or with the rest; ``code_dropout``: the action codes
     of that fraction of the states dropped, :func:`train.augment.drop_action_codes`), plus
     ``aux_weight`` times the auxiliary pose loss (:mod:`train.aux`; the network needs
     ``aux_outputs``); returns the mean loss of each epoch."""
     from tqdm.auto import tqdm
 
-    from train.augment import Augmentation, drop_action_codes
+    from train.augment import drop_action_codes, training_augmentation
 
-    augmentation = Augmentation(code_rows=code_rows, compression_mm=compression_mm) if augment else None
+    augmentation = training_augmentation(augment, compression_mm, code_rows)
     rng = np.random.default_rng(np.random.SeedSequence([5, seed]))
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     n = len(data["expert"])
@@ -447,8 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--augment", action="store_true", help="augment the training batches (train/augment.py)")
     parser.add_argument("--augment-compression-mm", type=float, default=0.0, metavar="MM",
-                        help="with --augment, press the tissue of each state by an indentation ~ U(0, MM) mm as the arm's 5 N "
-                        "press does (3.3 mm; train.augment.compress_rows; 0: off)")
+                        help="press the tissue of each state by an indentation ~ U(0, MM) mm as the arm's 5 N press does "
+                        "(3.3 mm; train.augment.compress_rows; 0: off); without --augment the press is the only change")
     parser.add_argument("--action-code", action="store_true", help="frames carry the move that produced them (sono_mj.env.coded_frame)")
     parser.add_argument("--frame-stack", type=int, default=4, help="frames stacked in a state (the paper: 4; more is a longer memory)")
     parser.add_argument("--code-dropout", type=float, default=0.0, metavar="P",
@@ -557,8 +557,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--code-dropout drops action codes: it needs --action-code")
     if args.augment_compression_mm < 0:
         parser.error(f"--augment-compression-mm is an indentation depth: it must be >= 0, got {args.augment_compression_mm}")
-    if args.augment_compression_mm and not args.augment:
-        parser.error("--augment-compression-mm is part of the augmentation: it needs --augment")
     if args.volumes and (args.extra_patients or args.extra_scans):
         parser.error("--extra-patients and --extra-scans come from the built-in cohort: they do not go with --volumes")
     out = Path(args.out)
