@@ -140,10 +140,15 @@ def run_episode(
         on_step(env, obs, info, None)
     improvements: list[float] = []
     confidence_changes: list[float] = []
+    contact = {"contact_lost_steps": 0, "contact_lost_ms": 0.0, "cost": 0.0}  # the arm's (robot="iiwa")
     while True:
         action = policy.act(obs, env)
         obs, _, terminated, truncated, info = env.step(action)
         improvements.append(float(info["delta_d"]) + float(info["delta_theta"]))
+        if "contact_lost_ms" in info:
+            contact["contact_lost_steps"] += int(bool(info["contact_lost"]))
+            contact["contact_lost_ms"] += float(info["contact_lost_ms"])
+            contact["cost"] += float(info["cost"])
         if info.get("confidence") is not None:
             confidence_changes.append(float(info.get("delta_c", 0.0)))
         if on_step is not None:
@@ -168,7 +173,26 @@ def run_episode(
         confidence_changes=confidence_changes or None,
     )
     metrics.extra["reconfigurations"] = int(info.get("reconfigurations", 0))  # the arm's (robot="iiwa")
+    if "contact_lost_ms" in info:
+        metrics.extra.update(contact)
     return metrics
+
+
+def contact_summary(results: list[EpisodeMetrics]) -> dict[str, Any]:
+    """The arm's contact over a row's cases: steps that ended with contact lost (the settled
+    force under the tissue's threshold, a blank image), the force drop-outs during the moves
+    (``info["contact_lost_ms"]`` summed; cases with any, the most in one case) and the summed
+    safe-RL cost (``info["cost"]``)."""
+    lost_ms = [float(c.extra["contact_lost_ms"]) for c in results]
+    return {
+        "cases": len(results),
+        "steps": int(sum(c.steps for c in results)),
+        "contact_lost_steps": int(sum(int(c.extra["contact_lost_steps"]) for c in results)),
+        "contact_lost_ms": float(sum(lost_ms)),
+        "contact_lost_ms_max_case": float(max(lost_ms)),
+        "cases_with_dropouts": int(sum(ms > 0 for ms in lost_ms)),
+        "cost": float(sum(float(c.extra["cost"]) for c in results)),
+    }
 
 
 @dataclass
@@ -268,6 +292,8 @@ def evaluate(
                 bar.update(1)
             summary = summarise(results) if results else {"cases": 0}
             summary["reconfigurations"] = sum(int(c.extra.get("reconfigurations", 0)) for c in results)
+            if results and all("contact_lost_ms" in c.extra for c in results):
+                summary["contact"] = contact_summary(results)
             rows.append(RowResult(policy.label, kind, results, summary, source, skipped))
     finally:
         bar.close()
@@ -359,6 +385,13 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
     if p["robot"] != "none":
         lines += ["", "Arm reconfigurations (lift, wrist turn, back down) over the cases: "
                   + "; ".join(f"{r.label} {r.summary.get('reconfigurations', 0)}" for r in evaluation.rows) + "."]
+    with_contact = [(r.label, r.summary["contact"]) for r in evaluation.rows if "contact" in r.summary]
+    if with_contact:
+        lines += ["", "Contact over the episodes' steps (settled contact lost: blank image; force drop-outs during the moves; "
+                  "safe-RL cost, `info[\"cost\"]`): "
+                  + "; ".join(f"{label} {c['contact_lost_steps']} of {c['steps']} steps lost, {c['cases_with_dropouts']} of "
+                              f"{c['cases']} cases with drop-outs ({c['contact_lost_ms']:.0f} ms in all, at most "
+                              f"{c['contact_lost_ms_max_case']:.0f} ms in one), cost {c['cost']:.1f}" for label, c in with_contact) + "."]
     if paper_reference and p["setting"] in PAPER_TABLE:
         lines += ["", "For reference, the paper's Table I (real volumes, no robot):", "", HEADER, RULE]
         lines.append(_paper_row(*INTRA_OBSERVER))

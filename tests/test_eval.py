@@ -489,3 +489,40 @@ def test_robot_options_reach_the_backend_and_an_unknown_one_is_named(volumes, tm
     assert built[-1].probe_contact == "face"
     with pytest.raises(ConfigurationError, match="robot='iiwa' has no option 'probe_contakt'"):
         ev.main(args + ["--robot-option", "probe_contakt=face"])
+
+
+@pytest.mark.parametrize("press_force", [5.0, 0.0])
+def test_the_arms_contact_loss_and_cost_are_summed_over_each_episode(volumes, press_force, monkeypatch):
+    """With the iiwa each case carries its steps' settled contact losses, force drop-outs
+    (``contact_lost_ms``) and safe-RL cost summed, as the environment's ``info`` reported them
+    step by step; the row sums them over its cases and the table says so. With the press taken
+    off (0 N) every step ends with contact lost (a blank image, one unit of cost each); at 5 N none."""
+    pytest.importorskip("sono_mj.backends.iiwa")
+    import eval.evaluate as ev
+
+    infos = []
+
+    def recording_run(env, policy, case, on_step=None):
+        def record(env_, obs, info, action):
+            if action is not None:
+                infos.append(info)
+        return real_run(env, policy, case, on_step=record)
+
+    real_run = ev.run_episode
+    monkeypatch.setattr(ev, "run_episode", recording_run)
+    result = evaluate([(ExpertPolicy(), "expert", "baseline")], robot="iiwa", volumes=volumes[:1], cases_per_volume=1,
+                      max_steps=4, progress=False, env_kwargs={"robot_options": {"press_force": press_force}})
+    case = result.rows[0].cases[0]
+    assert len(infos) == case.steps >= 1
+    assert case.extra["contact_lost_steps"] == sum(bool(i["contact_lost"]) for i in infos)
+    assert case.extra["contact_lost_ms"] == pytest.approx(sum(i["contact_lost_ms"] for i in infos))
+    assert case.extra["cost"] == pytest.approx(sum(i["cost"] for i in infos))
+    summary = result.rows[0].summary["contact"]
+    assert (summary["cases"], summary["steps"], summary["contact_lost_steps"]) == (1, case.steps, case.extra["contact_lost_steps"])
+    if press_force == 0.0:
+        assert case.extra["contact_lost_steps"] == case.steps and case.extra["cost"] >= case.steps
+    else:
+        assert case.extra["contact_lost_steps"] == 0 and case.extra["cost"] == 0.0
+    assert "steps lost" in markdown_table(result)
+    no_robot = evaluate([(ExpertPolicy(), "expert", "baseline")], volumes=volumes[:1], cases_per_volume=1, max_steps=2, progress=False)
+    assert "contact" not in no_robot.rows[0].summary and "cost" not in no_robot.rows[0].cases[0].extra
