@@ -1,6 +1,6 @@
 """Throughput of ``train.dqn --actors N``: interaction steps/s and learner updates/s.
 
-``python -m benchmarks.bench_distributed [--actors 1 2 4] [--iterations 40] [--volumes FILE ...]``
+``python -m benchmarks.bench_distributed [--actors 1 2 4] [--iterations 40] [--repeat R] [--volumes FILE ...]``
 prints JSON. Each configuration runs the real trainer (:func:`train.dqn.train`) with the
 robot ``iiwa`` and the confidence reward (the actors' confidence maps on one thread each),
 the quick preset's network and images, a token demonstration phase and pre-training, then
@@ -14,8 +14,10 @@ Figures per configuration ``inprocess`` (no Ray, one environment: the baseline) 
 ``updates_per_s`` (training steps / the same seconds; the paper's 1:10 ratio holds, so
 this is steps_per_s / 10), ``ratio_to_inprocess``; and ``learner_only_updates_per_s``:
 the learner's update rate on a filled memory with no environment stepping at all (its
-ceiling). On a 2-core machine the actors and the learner share the cores, so more actors
-can not add throughput once both cores are busy; the JSON records the load average.
+ceiling). ``--repeat R`` runs every configuration R times, interleaved, and reports each
+figure's median over the rounds (``steps_per_s_runs``: each round's rate). On a 2-core
+machine the actors and the learner share the cores, so more actors can not add
+throughput once both cores are busy; the JSON records the load average.
 """
 
 from __future__ import annotations
@@ -88,24 +90,47 @@ def learner_only(cfg: Any, updates: int = 40) -> float:
     return updates / (time.perf_counter() - t0)
 
 
-def run(actor_counts: Sequence[int], iterations: int, volumes: Sequence[str] | None) -> dict[str, Any]:
+def median_over_repeats(runs: Sequence[dict[str, float]]) -> dict[str, Any]:
+    """One configuration's figures over repeated runs: each figure's median (numpy's: the
+    mean of the middle two for an even count), and ``steps_per_s_runs``, every run's rate."""
+    import numpy as np
+
+    out: dict[str, Any] = {key: float(np.median([r[key] for r in runs])) for key in runs[0]}
+    out["steps_per_s_runs"] = [r["steps_per_s"] for r in runs]
+    return out
+
+
+def run(actor_counts: Sequence[int], iterations: int, volumes: Sequence[str] | None, repeat: int = 1) -> dict[str, Any]:
+    """The in-process baseline and each ``--actors N``, ``repeat`` times interleaved (each round
+    runs every configuration once, so all see the same load over time); each figure is the
+    median over the rounds, a configuration's ratio the median of its per-round ratios to
+    that round's baseline."""
     from sono_mj.backends import use_headless_gl
 
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
     use_headless_gl()
     out: dict[str, Any] = {"load_average_start": os.getloadavg(), "cpus": os.cpu_count(), "iterations": iterations,
-                           "robot": "iiwa", "confidence": True, "preset": "quick"}
+                           "robot": "iiwa", "confidence": True, "preset": "quick", "repeat": repeat}
     from train.distributed import connect
 
     # one local cluster for every pool, a logical CPU per actor (4 actors on 2 cores share them)
     started = connect(num_cpus=max([os.cpu_count() or 1, *actor_counts]))
+    learner, rounds = [], {name: [] for name in ["inprocess", *(f"actors_{n}" for n in actor_counts)]}
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = base_config(Path(tmp) / "inprocess", iterations, volumes)
-        out["learner_only_updates_per_s"] = learner_only(cfg)
-        out["inprocess"] = time_training(cfg)
-        for n in actor_counts:
-            res = time_training(replace(cfg, actors=n, run_dir=str(Path(tmp) / f"actors{n}")))
-            res["ratio_to_inprocess"] = res["steps_per_s"] / out["inprocess"]["steps_per_s"]
-            out[f"actors_{n}"] = res
+        for r in range(repeat):
+            cfg = base_config(Path(tmp) / f"inprocess{r}", iterations, volumes)
+            learner.append(learner_only(cfg))
+            base = time_training(cfg)
+            rounds["inprocess"].append(base)
+            for n in actor_counts:
+                res = time_training(replace(cfg, actors=n, run_dir=str(Path(tmp) / f"actors{n}-{r}")))
+                res["ratio_to_inprocess"] = res["steps_per_s"] / base["steps_per_s"]
+                rounds[f"actors_{n}"].append(res)
+    import numpy as np
+
+    out["learner_only_updates_per_s"] = float(np.median(learner))
+    out.update({name: median_over_repeats(runs) for name, runs in rounds.items()})
     out["load_average_end"] = os.getloadavg()
     if started:
         import ray
@@ -119,8 +144,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--actors", type=int, nargs="+", default=[1, 2, 4])
     parser.add_argument("--iterations", type=int, default=40, help="training steps of each timed RL phase")
     parser.add_argument("--volumes", nargs="+", default=None, help="volume files (default: the built-in cohort at 1 mm)")
+    parser.add_argument("--repeat", type=int, default=1, help="rounds of every configuration; figures are medians over them")
     args = parser.parse_args(argv)
-    print(json.dumps(run(args.actors, args.iterations, args.volumes), indent=2))
+    if args.repeat < 1:
+        parser.error(f"--repeat must be >= 1, got {args.repeat}")
+    print(json.dumps(run(args.actors, args.iterations, args.volumes, args.repeat), indent=2))
     return 0
 
 
