@@ -404,3 +404,26 @@ def test_dqn_refuses_negative_sizes_by_flag_before_any_work(tmp_path: Path, flag
     with pytest.raises(SystemExit, match=message):
         main(["--preset", "smoke", "--run-dir", str(tmp_path / "run"), flag, value])
     assert not (tmp_path / "run").exists()
+
+
+def test_press_force_reaches_the_training_episodes_only_and_needs_the_robot_free_simulator(tmp_path: Path) -> None:
+    """``--press-force 0 5``: the training environments get the robot-free press range (the
+    evaluations keep the paper's undeformed images, so the test split is measured as before);
+    with the arm, or a range that is not one, the run stops before any work."""
+    from train.dqn import env_kwargs, main, resolve_config
+
+    cfg = resolve_config({"preset": "smoke", "press_force": (0.0, 5.0)})
+    assert env_kwargs(cfg, "train")["robot_options"] == {"press_force": [0.0, 5.0]}
+    assert "robot_options" not in env_kwargs(cfg, "test")
+    assert "robot_options" not in env_kwargs(resolve_config({"preset": "smoke"}), "train")
+    env = make_vector_env(cfg, "train", 1)
+    try:
+        env.reset(seed=[3])
+        assert 0.0 <= env.envs[0].unwrapped.backend.press_force <= 5.0 and env.envs[0].unwrapped.backend.press_range == (0.0, 5.0)
+    finally:
+        env.close()
+    for flags, message in ((["--robot", "iiwa", "--press-force", "0", "5"], "--press-force is the robot-free simulator's press"),
+                           (["--press-force", "5", "1"], "--press-force is a range LOW HIGH")):
+        with pytest.raises(SystemExit, match=message):
+            main(["--preset", "smoke", "--run-dir", str(tmp_path / "run"), *flags])
+        assert not (tmp_path / "run").exists()

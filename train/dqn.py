@@ -165,6 +165,10 @@ class Config:
     augment_compression_mm: float = _arg(0.0, "press the tissue of sampled states by an indentation ~ U(0, this) mm "
                                          "(train.augment.compress_rows: the arm's 5 N press indents 3.3 mm; 0: off); "
                                          "alone the only transform, with --augment beside the others")
+    press_force: tuple[float, float] = _arg((0.0, 0.0), "robot none: the training episodes' images compressed as the arm's press "
+                                            "of a force ~ U(LOW, HIGH) N drawn per episode would compress them (the iiwa's tissue: "
+                                            "5 N indents 3.3 mm; sono_mj.backends.kinematic); 0 0: the paper's undeformed images",
+                                            type=float, nargs=2, metavar=("LOW", "HIGH"))
     extra_patients: int = _arg(0, "fresh virtual patients from the cohort generator beside the training volumes (never a test subject)")
     extra_scans: int = _arg(0, "further scans of each training subject beside the training volumes (never a test volume)")
     # -- learning curves on the test split (never used to pick a checkpoint)
@@ -271,6 +275,8 @@ def env_kwargs(cfg: Config, mode: str, num_envs: int = 1) -> dict[str, Any]:
     )
     if cfg.action_code:
         kwargs["action_code"] = True
+    if mode == "train" and max(cfg.press_force) > 0:
+        kwargs["robot_options"] = {"press_force": list(cfg.press_force)}
     if not cfg.volumes:
         for name in ("extra_patients", "extra_scans"):
             if getattr(cfg, name):
@@ -819,6 +825,11 @@ def train(cfg: Config) -> dict[str, Any]:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
     if not 0.0 <= cfg.demo_epsilon <= 1.0:
         raise SystemExit(f"--demo-epsilon must be in [0, 1], got {cfg.demo_epsilon}")
+    if not (len(cfg.press_force) == 2 and 0.0 <= cfg.press_force[0] <= cfg.press_force[1] < math.inf):
+        raise SystemExit(f"--press-force is a range LOW HIGH of forces (N) with 0 <= LOW <= HIGH, got {list(cfg.press_force)}")
+    if max(cfg.press_force) > 0 and cfg.robot != "none":
+        raise SystemExit(f"--press-force is the robot-free simulator's press; --robot {cfg.robot} presses with its own "
+                         "(the iiwa's press_force option, 5 N)")
     if cfg.imitation:
         check_imitation(cfg)
     run_dir = Path(cfg.run_dir or cfg.default_run_dir())
