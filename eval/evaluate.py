@@ -149,6 +149,8 @@ def run_episode(
             contact["contact_lost_steps"] += int(bool(info["contact_lost"]))
             contact["contact_lost_ms"] += float(info["contact_lost_ms"])
             contact["cost"] += float(info["cost"])
+            for term, value in info.get("cost_terms", {}).items():
+                contact[f"cost_{term}"] = contact.get(f"cost_{term}", 0.0) + float(value)
         if info.get("confidence") is not None:
             confidence_changes.append(float(info.get("delta_c", 0.0)))
         if on_step is not None:
@@ -192,6 +194,8 @@ def contact_summary(results: list[EpisodeMetrics]) -> dict[str, Any]:
         "contact_lost_ms_max_case": float(max(lost_ms)),
         "cases_with_dropouts": int(sum(ms > 0 for ms in lost_ms)),
         "cost": float(sum(float(c.extra["cost"]) for c in results)),
+        "cost_terms": {key[len("cost_"):]: float(sum(float(c.extra.get(key, 0.0)) for c in results))
+                       for key in sorted({k for c in results for k in c.extra if k.startswith("cost_")})},
     }
 
 
@@ -391,7 +395,9 @@ def markdown_table(evaluation: Evaluation, paper_reference: bool = True) -> str:
                   "safe-RL cost, `info[\"cost\"]`): "
                   + "; ".join(f"{label} {c['contact_lost_steps']} of {c['steps']} steps lost, {c['cases_with_dropouts']} of "
                               f"{c['cases']} cases with drop-outs ({c['contact_lost_ms']:.0f} ms in all, at most "
-                              f"{c['contact_lost_ms_max_case']:.0f} ms in one), cost {c['cost']:.1f}" for label, c in with_contact) + "."]
+                              f"{c['contact_lost_ms_max_case']:.0f} ms in one), cost {c['cost']:.1f}"
+                              + (" (" + ", ".join(f"{k} {v:.1f}" for k, v in c["cost_terms"].items()) + ")" if c["cost_terms"] else "")
+                              for label, c in with_contact) + "."]
     if paper_reference and p["setting"] in PAPER_TABLE:
         lines += ["", "For reference, the paper's Table I (real volumes, no robot):", "", HEADER, RULE]
         lines.append(_paper_row(*INTRA_OBSERVER))

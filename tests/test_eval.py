@@ -517,6 +517,9 @@ def test_the_arms_contact_loss_and_cost_are_summed_over_each_episode(volumes, pr
     assert case.extra["contact_lost_steps"] == sum(bool(i["contact_lost"]) for i in infos)
     assert case.extra["contact_lost_ms"] == pytest.approx(sum(i["contact_lost_ms"] for i in infos))
     assert case.extra["cost"] == pytest.approx(sum(i["cost"] for i in infos))
+    for term in infos[0]["cost_terms"]:
+        assert case.extra[f"cost_{term}"] == pytest.approx(sum(i["cost_terms"][term] for i in infos))
+    assert sum(result.rows[0].summary["contact"]["cost_terms"].values()) == pytest.approx(case.extra["cost"])
     summary = result.rows[0].summary["contact"]
     assert (summary["cases"], summary["steps"], summary["contact_lost_steps"]) == (1, case.steps, case.extra["contact_lost_steps"])
     if press_force == 0.0:
