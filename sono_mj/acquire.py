@@ -373,7 +373,8 @@ def acquire_patient(
     folder = Path(folder)
     acq = acquire(truth, backend, plan, probe=probe, seed=seed, progress=progress)
     seq_path, config_path = write_acquisition(acq, folder, float(truth.spacing.min() * 1e3), grid=truth if same_grid else None)
-    rec = reconstruct(read_sequence(seq_path), read_device_set(config_path), method=method, progress=progress)
+    # the patient's skin is where the images begin: no share of the first rows for the air above the face
+    rec = reconstruct(read_sequence(seq_path), read_device_set(config_path), method=method, progress=progress, clip_to_image=True)
     source = {"sequence": str(seq_path), "ground_truth": str(truth.metadata.get("source", truth.name))}
     out = save_reconstruction(rec, folder / "reconstructed.mha", up="+z", goal=truth.goal, source=source)
     patient = acquired_patient(rec, truth)

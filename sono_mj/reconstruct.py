@@ -66,8 +66,25 @@ ACCUMULATION_UNIT = 256.0
 
 
 # -- kernels (one frame at a time, voxel index = affine @ (col, row, 1)) --------------
+# ``proj`` (2 x 4): a voxel index's (col, row) in the frame's image plane, the pseudo-inverse
+# of the affine (:func:`image_projection`); ``clip`` False skips the imaged-region test.
+@numba.njit(cache=True, nogil=True, inline="always")
+def _imaged(proj, mask, rect, x, y, z):
+    col = int(math.floor(proj[0, 0] * x + proj[0, 1] * y + proj[0, 2] * z + proj[0, 3] + 0.5))
+    row = int(math.floor(proj[1, 0] * x + proj[1, 1] * y + proj[1, 2] * z + proj[1, 3] + 0.5))
+    return rect[0] <= col <= rect[1] and rect[2] <= row <= rect[3] and mask[row, col]
+
+
+def image_projection(affine: np.ndarray) -> np.ndarray:
+    """2 x 4 ``P`` with ``(col, row) = P @ (i, j, k, 1)``: a voxel index projected
+    orthogonally (in voxel units) onto the frame's image plane, ``A = affine``:
+    ``P = [pinv(A[:, :2]), -pinv(A[:, :2]) A[:, 2]]``."""
+    inv = np.linalg.pinv(affine[:, :2])
+    return np.ascontiguousarray(np.c_[inv, -inv @ affine[:, 2]])
+
+
 @numba.njit(cache=True, nogil=True)
-def _paste_nearest(image, mask, rect, affine, vsum, wsum):
+def _paste_nearest(image, mask, rect, affine, proj, clip, vsum, wsum):
     nx, ny, nz = wsum.shape
     for j in range(rect[2], rect[3] + 1):
         bx = affine[0, 1] * j + affine[0, 2]
@@ -80,12 +97,14 @@ def _paste_nearest(image, mask, rect, affine, vsum, wsum):
             iy = int(math.floor(by + affine[1, 0] * i + 0.5))
             iz = int(math.floor(bz + affine[2, 0] * i + 0.5))
             if 0 <= ix < nx and 0 <= iy < ny and 0 <= iz < nz:
+                if clip and not _imaged(proj, mask, rect, ix, iy, iz):
+                    continue
                 vsum[ix, iy, iz] += image[j, i]
                 wsum[ix, iy, iz] += 1.0
 
 
 @numba.njit(cache=True, nogil=True)
-def _paste_linear(image, mask, rect, affine, vsum, wsum):
+def _paste_linear(image, mask, rect, affine, proj, clip, vsum, wsum):
     nx, ny, nz = wsum.shape
     for j in range(rect[2], rect[3] + 1):
         bx = affine[0, 1] * j + affine[0, 2]
@@ -121,13 +140,15 @@ def _paste_linear(image, mask, rect, affine, vsum, wsum):
                         wz = fz if cz else 1.0 - fz
                         if wz == 0.0:
                             continue
+                        if clip and not _imaged(proj, mask, rect, ix + cx, iy + cy, iz + cz):
+                            continue
                         w = wx * wy * wz
                         vsum[ix + cx, iy + cy, iz + cz] += w * v
                         wsum[ix + cx, iy + cy, iz + cz] += w
 
 
 @numba.njit(cache=True, nogil=True)
-def _paste_sdw(image, mask, rect, affine, spacing, radius, alpha, vsum, wsum):
+def _paste_sdw(image, mask, rect, affine, proj, clip, spacing, radius, alpha, vsum, wsum):
     nx, ny, nz = wsum.shape
     hx, hy, hz = radius / spacing[0], radius / spacing[1], radius / spacing[2]
     r2 = radius * radius
@@ -151,6 +172,8 @@ def _paste_sdw(image, mask, rect, affine, spacing, radius, alpha, vsum, wsum):
                     for iz in range(max(0, int(math.ceil(pz - hz))), min(nz - 1, int(math.floor(pz + hz))) + 1):
                         d2 = dxy2 + ((iz - pz) * spacing[2]) ** 2
                         if d2 <= r2:
+                            if clip and not _imaged(proj, mask, rect, ix, iy, iz):
+                                continue
                             w = 1.0 / (math.sqrt(d2) + alpha) ** 2
                             vsum[ix, iy, iz] += w * v
                             wsum[ix, iy, iz] += w
@@ -353,6 +376,7 @@ def reconstruct(
     radius_mm: float | None = None,
     alpha_mm: float | None = None,
     progress: bool = False,
+    clip_to_image: bool = False,
 ) -> Reconstruction:
     """Reconstruct ``sequence`` on the grid of ``device_set``'s ``<VolumeReconstruction>``.
 
@@ -364,6 +388,11 @@ def reconstruct(
             recomputed from the frames).
         frame: output coordinate frame (default the configuration's, ``Reference``).
         progress: show a tqdm bar over the frames.
+        clip_to_image: a voxel takes a share of a frame's pixel only where the voxel itself
+            projects into that frame's imaged region (clip rectangle and fan): no share for
+            voxels above the probe face (air) or beside the image's edges. PLUS splats and
+            weights those too (off: its rule), which lifts the skin of a reconstruction by
+            about a voxel (linear) or the radius (sdw), docs/reconstruction.md.
 
     Invalid frames (a transform on the chain or the image not OK) are skipped and
     counted in ``stats``.
@@ -393,13 +422,14 @@ def reconstruct(
     t0, c0 = time.perf_counter(), time.process_time()
     for n in iterator:
         affine = grid.index_from_frame(matrices[n])
+        proj = image_projection(affine)
         image = sequence.images[n]
         if method == "sdw":
-            _paste_sdw(image, mask, rect, affine, grid.spacing, radius, alpha, vsum, wsum)
+            _paste_sdw(image, mask, rect, affine, proj, clip_to_image, grid.spacing, radius, alpha, vsum, wsum)
         elif config.interpolation == "nearest":
-            _paste_nearest(image, mask, rect, affine, vsum, wsum)
+            _paste_nearest(image, mask, rect, affine, proj, clip_to_image, vsum, wsum)
         else:
-            _paste_linear(image, mask, rect, affine, vsum, wsum)
+            _paste_linear(image, mask, rect, affine, proj, clip_to_image, vsum, wsum)
     paste_s, paste_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     mean = np.divide(vsum, wsum, out=np.zeros_like(vsum), where=wsum > 0)
     if np.issubdtype(sequence.images.dtype, np.integer):
@@ -424,6 +454,7 @@ def reconstruct(
         "frames_skipped_image_status": int((~sequence.image_valid).sum()),
         "method": method if method == "sdw" else f"plus-{config.interpolation}",
         "hole_filling": bool(method == "plus" and config.hole_filling),
+        "clip_to_image": bool(clip_to_image),
         "grid_shape": list(grid.shape),
         "spacing_mm": grid.spacing.tolist(),
         "origin_mm": grid.origin.tolist(),
@@ -508,6 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", default=None, help="output coordinate frame (default: the configuration's, Reference)")
     p.add_argument("--up", default=None, help="output axis out of the patient, +x..-z (default: against the mean beam)")
     p.add_argument("--radius", type=float, default=None, metavar="MM", help="sdw: radius (default 2 voxels)")
+    p.add_argument("--clip-to-image", action="store_true",
+                   help="a voxel takes a pixel's share only where it projects into that frame's imaged region "
+                   "(no share for the air above the probe face: the skin is not lifted; PLUS's rule is off)")
     p.add_argument("--preview", default=None, metavar="PNG", help="write three orthogonal slices to this PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -517,7 +551,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     sequence = read_sequence(args.sequence)
     device_set = read_device_set(args.config)
-    rec = reconstruct(sequence, device_set, method=args.method, spacing_mm=args.spacing, frame=args.frame, radius_mm=args.radius, progress=not args.quiet)
+    rec = reconstruct(sequence, device_set, method=args.method, spacing_mm=args.spacing, frame=args.frame, radius_mm=args.radius,
+                      progress=not args.quiet, clip_to_image=args.clip_to_image)
     source = {"sequence": str(args.sequence), "config": str(args.config)}
     out = save_reconstruction(rec, args.out, up=args.up, source=source)
     if args.preview:

@@ -80,7 +80,8 @@ def test_acquired_patient_lies_on_the_truth_grid_with_its_goal(phantom, tmp_path
     np.testing.assert_array_equal(loaded.data, patient.data)
     np.testing.assert_allclose(loaded.goal.matrix, phantom.goal.matrix, atol=1e-9)
     agreement = report["agreement"]
-    assert agreement["ncc"] >= 0.95 and abs(agreement["skin_median_mm"]) <= 1.0
+    assert agreement["ncc"] >= 0.95 and abs(agreement["skin_median_mm"]) <= 0.25  # reconstructed clipped to the images
+    assert report["reconstruction"]["clip_to_image"]
     assert json.loads((tmp_path / "report.json").read_text())["frames"] == 82
 
 
@@ -121,3 +122,24 @@ def test_eval_acquired_runs_the_same_starts_on_truth_and_patient(phantom, tmp_pa
     assert [r["summary"]["successes"] for r in truth["rows"]] == [1]  # the expert, on the phantom
     assert [r["summary"]["successes"] for r in acquired["rows"]] == [1]  # and on its acquired twin
     assert (out / "patients" / "truth" / "reconstructed.goal.json").exists()
+
+
+@pytest.mark.parametrize("method, radius_mm", [("plus", None), ("sdw", 1.0), ("sdw", 2.0)])
+def test_clipping_to_the_images_keeps_the_skin_where_the_images_begin(phantom, tmp_path, method, radius_mm):
+    """PLUS's splatting (and the paper's sdw within its radius) gives the air above the probe
+    face a share of the first image rows, so the skin the environment extracts sits about a
+    voxel (linear) or the radius (sdw) above the truth's; with ``clip_to_image`` a voxel only
+    takes pixels of frames whose imaged region it lies in: the skin within 0.25 mm of the
+    truth's (median over the columns), the image agreement no worse."""
+    from sono_mj.acquire import acquired_patient
+
+    acq = acquire(phantom, make_robot("none"), PLAN, probe=PROBE, seed=1)
+    seq, config = write_acquisition(acq, tmp_path, spacing_mm=1.0, grid=phantom)
+    agreement = {}
+    for clip in (False, True):
+        rec = reconstruct(read_sequence(seq), read_device_set(config), method=method, radius_mm=radius_mm, clip_to_image=clip)
+        agreement[clip] = compare(acquired_patient(rec, phantom), phantom, bone_gray=PHANTOM_BONE)
+        assert rec.stats["clip_to_image"] == clip
+    assert agreement[False]["skin_median_mm"] >= 0.5
+    assert abs(agreement[True]["skin_median_mm"]) <= 0.25
+    assert agreement[True]["ncc"] >= agreement[False]["ncc"] - 0.005
