@@ -140,6 +140,8 @@ def test_clipping_to_the_images_keeps_the_skin_where_the_images_begin(phantom, t
         rec = reconstruct(read_sequence(seq), read_device_set(config), method=method, radius_mm=radius_mm, clip_to_image=clip)
         agreement[clip] = compare(acquired_patient(rec, phantom), phantom, bone_gray=PHANTOM_BONE)
         assert rec.stats["clip_to_image"] == clip
+    print(f"\n{method} r={radius_mm}: skin {agreement[False]['skin_median_mm']:+.2f} -> {agreement[True]['skin_median_mm']:+.2f} mm, "
+          f"NCC {agreement[False]['ncc']:.3f} -> {agreement[True]['ncc']:.3f}")
     assert agreement[False]["skin_median_mm"] >= 0.5
     assert abs(agreement[True]["skin_median_mm"]) <= 0.25
     assert agreement[True]["ncc"] >= agreement[False]["ncc"] - 0.005
