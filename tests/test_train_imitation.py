@@ -119,11 +119,16 @@ def test_hour_and_long_presets_are_the_quick_preset_with_a_longer_rl_phase(name:
     assert longer.imitation and longer.expert_labels and longer.lr_values == (1e-4, 1e-4, 5e-5, 2.5e-5)
 
 
-def test_fast_preset_is_the_hour_preset_with_phase_0s_fresh_patients_in_rl() -> None:
-    """The recipe docs/training.md measured on both splits: the hour preset, and the 60 fresh
-    generated patients phase 0 trains on also in the RL phase's environments."""
+def test_fast_preset_is_the_hour_preset_with_phase_0s_fresh_patients_and_press_in_rl() -> None:
+    """The recipe docs/training.md measured on both splits: the hour preset, the 60 fresh
+    generated patients phase 0 trains on also in the RL phase's environments, and phase 0's
+    press (U(0, 5) mm) alone in the learner's sampled states."""
+    from train.dqn import learner_augmentation
+
     hour, fast = (resolve_config({"preset": p}) for p in ("hour", "fast"))
     differ = {f: (getattr(hour, f), getattr(fast, f)) for f in vars(hour) if getattr(hour, f) != getattr(fast, f)}
-    assert differ == {"preset": ("hour", "fast"), "extra_patients": (0, 60)}
-    assert fast.imitation_extra_patients == 60
+    assert differ == {"preset": ("hour", "fast"), "extra_patients": (0, 60), "augment_compression_mm": (0.0, 5.0)}
+    assert fast.imitation_extra_patients == 60 and fast.imitation_compression_mm == fast.augment_compression_mm
     assert env_kwargs(fast, "train")["extra_patients"] == 60 and "extra_patients" not in env_kwargs(hour, "train")
+    press = learner_augmentation(fast)
+    assert (press.compression_mm, press.gain, press.speckle, press.shift) == (5.0, 1.0, 0.0, 0) and learner_augmentation(hour) is None

@@ -84,7 +84,7 @@ class Config:
 
     # -- experiment
     preset: str = _arg("paper", "paper: the full schedule; long: DAgger imitation + 20k RL updates, about 1.5 h on 2 CPU cores; "
-                       "hour: the same with 10k RL updates, about 1 h; fast: hour with phase 0's fresh patients in RL too; "
+                       "hour: the same with 10k RL updates, about 1 h; fast: hour with phase 0's fresh patients and the arm's press in RL too; "
                        "quick: with 2k RL updates, about 30 min; smoke: < 2 min",
                        choices=("paper", "long", "hour", "fast", "quick", "smoke"))
     robot: str = _arg("none", "pose backend", choices=("none", "iiwa", "iiwa-kinematic"))
@@ -227,9 +227,12 @@ PRESETS["hour"] = {**PRESETS["quick"], "iterations": 10_000, "eps_decay_steps": 
 PRESETS["long"] = {**PRESETS["quick"], "iterations": 20_000, "eps_decay_steps": 100_000, "lr_boundaries": (7_000, 14_000, 18_000)}
 # About 1 h on 2 CPU cores: the hour preset with phase 0's 60 fresh generated patients in the
 # RL phase too (never a test subject): RL then stops learning the inter-patient split's few
-# training subjects by heart (docs/training.md, "The inter-patient split"); on the intra split
-# it neither helps nor costs.
-PRESETS["fast"] = {**PRESETS["hour"], "extra_patients": 60}  # as many as phase 0 trains on (imitation_extra_patients)
+# training subjects by heart; and the arm's 5 N press (3.3 mm) in the learner's sampled states
+# (U(0, 5) mm, the press only): trained with robot none, the network then reads the arm's
+# compressed images as well (inter, three seeds: 76 % robot none, 72 % with the iiwa, against
+# 75 % and 64 % without the press; docs/training.md, "The inter-patient split").
+PRESETS["fast"] = {**PRESETS["hour"], "extra_patients": 60,  # as many as phase 0 trains on (imitation_extra_patients)
+                   "augment_compression_mm": 5.0}  # as phase 0's imitation_compression_mm
 
 
 def build_parser() -> argparse.ArgumentParser:
