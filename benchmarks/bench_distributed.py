@@ -43,7 +43,8 @@ def base_config(run_dir: Path, iterations: int, volumes: Sequence[str] | None) -
     from train.dqn import resolve_config
 
     return resolve_config(dict(
-        preset="quick", robot="iiwa", conf=True, run_dir=str(run_dir), pretrain_demos=64, pretrain_updates=1, demo_init=64,
+        # no phase 0: the quick preset imitates first (16-21 min), which is not what is timed here
+        preset="quick", imitation=False, robot="iiwa", conf=True, run_dir=str(run_dir), pretrain_demos=64, pretrain_updates=1, demo_init=64,
         iterations=iterations, checkpoint_interval=10**9, checkpoint_keep=4, eval_episodes=0, test_eval=False,
         progress=False, threads=1, volumes=tuple(volumes) if volumes else None,
     ))

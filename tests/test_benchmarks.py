@@ -44,3 +44,14 @@ def test_distributed_figures_are_medians_over_interleaved_rounds(monkeypatch, tm
     assert out["learner_only_updates_per_s"] == 2.0 and out["repeat"] == 3
     with pytest.raises(ValueError, match="repeat must be >= 1, got 0"):
         bench.run([1], iterations=5, volumes=None, repeat=0)
+
+
+def test_the_distributed_benchmark_times_the_rl_phase_without_phase_0(tmp_path) -> None:
+    """The quick preset starts with phase 0 (DAgger imitation, 16-21 min); the benchmark's
+    configurations skip it, so what is timed is the RL phase's stepping and updates only."""
+    import benchmarks.bench_distributed as bench
+    from train.dqn import resolve_config
+
+    assert resolve_config({"preset": "quick"}).imitation
+    cfg = bench.base_config(tmp_path / "run", 5, None)
+    assert not cfg.imitation and cfg.preset == "quick" and cfg.robot == "iiwa" and cfg.conf and cfg.iterations == 5
