@@ -31,6 +31,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
+
 
 def _rl_phase_seconds(run_dir: Path) -> float:
     root = run_dir / "checkpoints"
@@ -64,7 +66,6 @@ def time_training(cfg: Any) -> dict[str, float]:
 
 def learner_only(cfg: Any, updates: int = 40) -> float:
     """Updates/s of :func:`train.dqn.dqn_update` on a random filled memory (no environments)."""
-    import numpy as np
     import torch
 
     from train.dqn import dqn_update
@@ -94,8 +95,6 @@ def learner_only(cfg: Any, updates: int = 40) -> float:
 def median_over_repeats(runs: Sequence[dict[str, float]]) -> dict[str, Any]:
     """One configuration's figures over repeated runs: each figure's median (numpy's: the
     mean of the middle two for an even count), and ``steps_per_s_runs``, every run's rate."""
-    import numpy as np
-
     out: dict[str, Any] = {key: float(np.median([r[key] for r in runs])) for key in runs[0]}
     out["steps_per_s_runs"] = [r["steps_per_s"] for r in runs]
     return out
@@ -128,8 +127,6 @@ def run(actor_counts: Sequence[int], iterations: int, volumes: Sequence[str] | N
                 res = time_training(replace(cfg, actors=n, run_dir=str(Path(tmp) / f"actors{n}-{r}")))
                 res["ratio_to_inprocess"] = res["steps_per_s"] / base["steps_per_s"]
                 rounds[f"actors_{n}"].append(res)
-    import numpy as np
-
     out["learner_only_updates_per_s"] = float(np.median(learner))
     out.update({name: median_over_repeats(runs) for name, runs in rounds.items()})
     out["load_average_end"] = os.getloadavg()

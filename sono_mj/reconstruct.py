@@ -75,6 +75,9 @@ def _imaged(proj, mask, rect, x, y, z):
     return rect[0] <= col <= rect[1] and rect[2] <= row <= rect[3] and mask[row, col]
 
 
+_NO_PROJECTION = np.zeros((2, 4))  # the kernels' placeholder when clip_to_image is off
+
+
 def image_projection(affine: np.ndarray) -> np.ndarray:
     """2 x 4 ``P`` with ``(col, row) = P @ (i, j, k, 1)``: a voxel index projected
     orthogonally (in voxel units) onto the frame's image plane, ``A = affine``:
@@ -422,7 +425,7 @@ def reconstruct(
     t0, c0 = time.perf_counter(), time.process_time()
     for n in iterator:
         affine = grid.index_from_frame(matrices[n])
-        proj = image_projection(affine)
+        proj = image_projection(affine) if clip_to_image else _NO_PROJECTION
         image = sequence.images[n]
         if method == "sdw":
             _paste_sdw(image, mask, rect, affine, proj, clip_to_image, grid.spacing, radius, alpha, vsum, wsum)
