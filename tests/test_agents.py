@@ -36,3 +36,17 @@ def test_agent_loads_with_its_training_image_size(agent: Path) -> None:
     net.load_state_dict(blob["state_dict"])
     with torch.no_grad():
         assert action == int(net.eval()(torch.from_numpy(obs[None])).argmax())
+
+
+@pytest.mark.parametrize("agent", [p for p in AGENTS if (p / "config.json").exists()], ids=lambda p: p.name)
+def test_agent_name_says_the_reward_it_was_trained_with(agent: Path) -> None:
+    """A folder named ``...-conf-...`` was trained with the confidence-aware reward, one named
+    ``...-noconf-...`` without it (the rows of Table I are picked by these names)."""
+    import json
+
+    conf = json.loads((agent / "config.json").read_text()).get("conf")
+    parts = agent.name.split("-")
+    if "conf" in parts:
+        assert conf is True, f"{agent.name}: config.json has conf={conf}"
+    if "noconf" in parts:
+        assert conf is False, f"{agent.name}: config.json has conf={conf}"
