@@ -3,6 +3,7 @@ size they were trained on, and give the greedy action of their own weights."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +42,7 @@ def test_agent_loads_with_its_training_image_size(agent: Path) -> None:
 @pytest.mark.parametrize("agent", [p for p in AGENTS if (p / "config.json").exists()], ids=lambda p: p.name)
 def test_agent_name_says_the_reward_it_was_trained_with(agent: Path) -> None:
     """A folder named ``...-conf-...`` was trained with the confidence-aware reward, one named
-    ``...-noconf-...`` without it (the rows of Table I are picked by these names)."""
-    import json
-
+    ``...-noconf-...`` without it (the README and docs cite the networks by these names)."""
     conf = json.loads((agent / "config.json").read_text()).get("conf")
     parts = agent.name.split("-")
     if "conf" in parts:
