@@ -86,16 +86,18 @@ def side_by_side(truth: Evaluation, acquired: Evaluation, reports: Sequence[dict
     lines += [
         "",
         "Reconstructions against their truth (`sono_mj.acquire.compare`: NCC where both are non-zero; skin = the "
-        "environment's surface, reconstruction minus truth; bone = first voxel >= the threshold down each column):",
+        "environment's surface, reconstruction minus truth; bone = the first echo down each column, a voxel >= its volume's "
+        "threshold with acoustic shadow below; found = the truth's bone columns where the reconstruction has bone too):",
         "",
-        "| volume | frames | NCC | covered | skin median (mm) | skin within 1 mm | bone columns | bone within 1 mm | bone gray |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| volume | frames | NCC | covered | skin median (mm) | skin within 1 mm | bone columns (truth) | found | bone within 1 mm | bone gray (truth / rec.) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name, r in zip(names, reports):
         g = r["agreement"]
         lines.append(
             f"| {name} | {r['frames']} | {g['ncc']:.3f} | {100 * g['covered_fraction_of_truth']:.0f} % | {g['skin_median_mm']:+.2f} "
-            f"| {100 * g['skin_within_1mm']:.0f} % | {g['bone_columns']} | {100 * g['bone_surface_within_1mm']:.0f} % | {g['bone_gray']:.0f} |"
+            f"| {100 * g['skin_within_1mm']:.0f} % | {g['bone_columns_truth']} | {100 * g['bone_found_fraction']:.0f} % "
+            f"| {100 * g['bone_surface_within_1mm']:.0f} % | {g['bone_gray']:.0f} / {g['bone_gray_reconstructed']:.0f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -113,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="none", choices=("none", "iiwa", "iiwa-kinematic"), help="navigation robot")
     p.add_argument("--acquire-robot", default="none", choices=("none", "iiwa", "iiwa-kinematic"), help="robot of the sweep")
     p.add_argument("--method", default="plus", choices=("plus", "sdw"), help="reconstruction (default plus: linear splat + STICK)")
-    p.add_argument("--bone-gray", type=float, default=None, help=f"bone threshold (default the truth's {100 * BONE_QUANTILE:g}th percentile)")
+    p.add_argument("--bone-gray", type=float, default=None, help=f"bone echo threshold, both volumes (default each volume's own {100 * BONE_QUANTILE:g}th percentile)")
     add_plan_arguments(p)
     add_probe_arguments(p)
     p.add_argument("--out", default="results/acquired")

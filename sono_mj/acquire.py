@@ -66,9 +66,15 @@ from sono_mj.volume import Volume, load_volume
 
 #: The paper's impedance: stiffness in the skin plane and along the probe (N/m), pressing force (N).
 PAPER_IMPEDANCE = {"k_tangential": 2000.0, "k_normal": 50.0, "press_force": 5.0}
-#: Default bone rule of :func:`compare`: a voxel is bone echo from the truth's 99.5th percentile of non-zero gray
-#: values (the cohort's specular bone echo is its brightest ~0.5 %; tissue speckle reaches the 99th percentile).
+#: Default bone rule of :func:`compare`: a voxel is bone echo from the 99.5th percentile of the volume's own
+#: gray values where both volumes fill (the cohort's specular bone echo is its brightest ~0.5 %; tissue speckle
+#: reaches the 99th percentile) ...
 BONE_QUANTILE = 0.995
+#: ... if the tissue from this far to this far below it (mm) is acoustic shadow: its mean gray is under
+#: ``SHADOW_FRACTION`` times the volume's median non-zero gray. Bone reflects nearly all the sound, so the
+#: column below its echo is dark; a speckle peak has tissue below it.
+SHADOW_MM = (3.0, 10.0)
+SHADOW_FRACTION = 0.35
 #: Continuous sweeps: via points of a pass this far apart (mm; the iiwa's knots are 2 mm apart) ...
 VIA_MM = 2.0
 #: ... the beam along the skin normal from height differences over +- this distance (mm) ...
@@ -280,25 +286,40 @@ def write_acquisition(acq: Acquisition, folder: str | Path, spacing_mm: float, g
     return sequence, config
 
 
-def first_bone_depth(data: np.ndarray, spacing_z: float, threshold: float) -> np.ndarray:
-    """Per (x, y) column, the height (m above voxel 0) of the first voxel >= ``threshold`` going down; NaN if none."""
-    bone = data >= threshold
+def first_bone_depth(data: np.ndarray, spacing_z: float, threshold: float, shadow_gray: float,
+                     shadow_mm: tuple[float, float] = SHADOW_MM) -> np.ndarray:
+    """Per (x, y) column of ``data`` (z up), the height (m above voxel 0) of the first bone echo
+    going down, NaN if none: the highest voxel ``>= threshold`` under which the voxels
+    ``shadow_mm[0]`` to ``shadow_mm[1]`` deeper average below ``shadow_gray`` (the echo's
+    acoustic shadow; outside the volume counts as shadow)."""
+    near, far = (max(1, int(round(mm * 1e-3 / spacing_z))) for mm in shadow_mm)
+    if far < near:
+        raise ConfigurationError(f"shadow_mm must be an increasing (near, far) pair of depths, got {shadow_mm!r}")
+    # running sums along z with ``far`` zero voxels below the volume: deeper[z] = mean of data[z - far .. z - near]
+    padded = np.concatenate([np.zeros(data.shape[:2] + (far,), np.float64), data.astype(np.float64)], axis=2)
+    sums = np.concatenate([np.zeros(data.shape[:2] + (1,)), np.cumsum(padded, axis=2)], axis=2)
+    z = np.arange(data.shape[2])
+    deeper = (sums[:, :, z + far - near + 1] - sums[:, :, z]) / (far - near + 1)
+    bone = (data >= threshold) & (deeper < shadow_gray)
     has = bone.any(axis=2)
     top = data.shape[2] - 1 - np.argmax(bone[:, :, ::-1], axis=2)
     return np.where(has, top * spacing_z, np.nan)
 
 
-def bone_threshold(truth: Volume, bone_gray: float | None = None, bone_quantile: float = BONE_QUANTILE) -> float:
+def bone_threshold(values: np.ndarray | Volume, bone_gray: float | None = None, bone_quantile: float = BONE_QUANTILE) -> float:
     """The gray value from which a voxel counts as bone echo: ``bone_gray`` if given,
-    else the ``bone_quantile`` quantile of the truth's non-zero voxels (a rule that
-    follows the volumes' gray scale instead of a fixed number)."""
+    else the ``bone_quantile`` quantile of the non-zero ``values`` (a volume's data or
+    some of its voxels: a rule that follows each volume's gray scale instead of a fixed number)."""
     if bone_gray is not None:
         if not (np.isfinite(bone_gray) and bone_gray > 0):
             raise ConfigurationError(f"bone_gray must be a positive gray value, got {bone_gray!r}")
         return float(bone_gray)
     if not 0.0 < bone_quantile < 1.0:
         raise ConfigurationError(f"bone_quantile must lie in (0, 1), got {bone_quantile!r}")
-    return float(np.quantile(truth.data[truth.data > 0], bone_quantile))
+    data = np.asarray(values.data if isinstance(values, Volume) else values)
+    if not (data > 0).any():
+        raise ConfigurationError("bone_threshold: no non-zero gray value to take a quantile of")
+    return float(np.quantile(data[data > 0], bone_quantile))
 
 
 def compare(reconstructed: Volume, truth: Volume, bone_gray: float | None = None, bone_quantile: float = BONE_QUANTILE) -> dict[str, float]:
@@ -306,7 +327,12 @@ def compare(reconstructed: Volume, truth: Volume, bone_gray: float | None = None
 
     The truth is sampled (trilinear) at the reconstruction's voxel centres (both in the
     world frame); NCC over the voxels both fill (non-zero); the bone surface is the first
-    voxel >= :func:`bone_threshold` down each column, compared where both have one; the
+    bone echo down each column (:func:`first_bone_depth`: a voxel >= :func:`bone_threshold`
+    with acoustic shadow below it), in each volume by its own threshold (``bone_gray`` for
+    both if given: compounding averages the specular echo with its neighbours, so a
+    reconstruction's brightest voxels are dimmer than the truth's) over the voxels both
+    fill; reported: the truth's bone columns, the fraction of them where the
+    reconstruction finds bone too, and the distance where both do; the
     skin is what the environment uses (:func:`sono_mj.surface.extract_surface` of each),
     compared over the columns both footprints cover (signed: reconstruction minus truth).
     """
@@ -318,11 +344,16 @@ def compare(reconstructed: Volume, truth: Volume, bone_gray: float | None = None
     both = (ours > 0) & (expected > 0)
     a, b = ours[both] - ours[both].mean(), expected[both] - expected[both].mean()
     ncc = float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum())) if both.any() else float("nan")
-    threshold = bone_threshold(truth, bone_gray, bone_quantile)
     dz = reconstructed.spacing[2]
-    h_ours = first_bone_depth(np.where(both, ours, 0), dz, threshold)
-    h_truth = first_bone_depth(np.where(both, expected, 0), dz, threshold)
+    heights, thresholds = [], []
+    for data in (ours, expected):
+        filled = np.where(both, data, 0)
+        thresholds.append(bone_threshold(data[both], bone_gray, bone_quantile) if both.any() else float("nan"))
+        shadow = SHADOW_FRACTION * float(np.median(data[both])) if both.any() else 0.0
+        heights.append(first_bone_depth(filled, dz, thresholds[-1], shadow))
+    h_ours, h_truth = heights
     diff = np.abs(h_ours - h_truth)[np.isfinite(h_ours) & np.isfinite(h_truth)] * 1e3
+    truth_columns = int(np.isfinite(h_truth).sum())
     skin_ours, skin_truth = extract_surface(reconstructed), extract_surface(truth)
     xs, ys = np.meshgrid(skin_ours.xs, skin_ours.ys, indexing="ij")
     on_both = skin_ours.footprint & np.asarray(skin_truth.inside(xs, ys))
@@ -331,10 +362,14 @@ def compare(reconstructed: Volume, truth: Volume, bone_gray: float | None = None
         "ncc": ncc,
         "covered_fraction_of_truth": float(both.sum() * np.prod(reconstructed.spacing) / max(1e-12, (truth.data > 0).sum() * np.prod(truth.spacing))),
         "mean_abs_gray_diff": float(np.abs(ours[both] - expected[both]).mean()) if both.any() else float("nan"),
-        "bone_gray": threshold,
+        "bone_gray": thresholds[1],
+        "bone_gray_reconstructed": thresholds[0],
+        "bone_columns_truth": truth_columns,
+        "bone_found_fraction": float(diff.size / truth_columns) if truth_columns else float("nan"),
         "bone_columns": int(diff.size),
         "bone_surface_median_mm": float(np.median(diff)) if diff.size else float("nan"),
-        "bone_surface_within_1mm": float((diff <= 1.0).mean()) if diff.size else float("nan"),
+        # 1e-6 mm of slack: a one-voxel step of 1 mm is 1.0000000002 mm in floating point
+        "bone_surface_within_1mm": float((diff <= 1.0 + 1e-6).mean()) if diff.size else float("nan"),
         "skin_columns": int(skin.size),
         "skin_median_mm": float(np.median(skin)) if skin.size else float("nan"),
         "skin_within_1mm": float((np.abs(skin) <= 1.0).mean()) if skin.size else float("nan"),
@@ -408,7 +443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--method", default="sdw", choices=["sdw", "plus"], help="reconstruction (default the paper's sdw)")
     add_probe_arguments(p)
     p.add_argument("--frames-grid", action="store_true", help="grid covering the frames instead of the truth's grid")
-    p.add_argument("--bone-gray", type=float, default=None, help=f"bone echo threshold of the comparison (default: the truth's {100 * BONE_QUANTILE:g}th percentile)")
+    p.add_argument("--bone-gray", type=float, default=None, help=f"bone echo threshold of the comparison, both volumes (default: each volume's own {100 * BONE_QUANTILE:g}th percentile)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     truth = load_volume(args.volume)

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from sono_mj.acquire import Acquisition, SweepPlan, acquire, acquire_patient, bone_threshold, compare, make_robot, write_acquisition
+from sono_mj.acquire import (Acquisition, SweepPlan, acquire, acquire_patient, bone_threshold, compare, first_bone_depth, make_robot,
+                             write_acquisition)
 from sono_mj.exceptions import ConfigurationError
 from sono_mj.imaging import LinearProbe, pixel_positions
 from sono_mj.plus import image_to_frame, read_device_set, read_sequence
@@ -105,6 +106,43 @@ def test_bone_threshold_rule():
     for bad in ({"bone_gray": 0.0}, {"bone_gray": float("nan")}, {"bone_quantile": 1.0}):
         with pytest.raises(ConfigurationError, match="bone_"):
             bone_threshold(truth, **bad)
+
+
+def test_bone_echo_is_a_bright_voxel_with_acoustic_shadow_below():
+    """One column per case (z up, 1 mm voxels, tissue 50): an echo of 240 with shadow (5)
+    below is bone; the same echo with tissue below is a speckle peak; outside the volume
+    counts as shadow; of two echoes the higher one with shadow wins."""
+    col = lambda: np.full(40, 50.0)  # noqa: E731
+    bone = col(); bone[:20] = 5.0; bone[20] = 240.0
+    speckle = col(); speckle[25] = 240.0
+    bottom = col(); bottom[1] = 240.0  # 3-10 mm below voxel 1 is below the volume
+    both = col(); both[:10] = 5.0; both[10] = 240.0; both[30] = 240.0  # bone at 10, speckle at 30
+    data = np.stack([bone, speckle, bottom, both])[:, None, :]
+    heights = first_bone_depth(data, 1e-3, threshold=200.0, shadow_gray=0.35 * 50.0)[:, 0]
+    np.testing.assert_allclose(heights[[0, 2, 3]], [0.020, 0.001, 0.010])
+    assert np.isnan(heights[1])
+    with pytest.raises(ConfigurationError, match="shadow_mm"):
+        first_bone_depth(data, 1e-3, 200.0, 17.5, shadow_mm=(10.0, 3.0))
+
+
+def test_compare_ignores_speckle_peaks_and_a_dimmer_reconstruction(phantom):
+    """Bright isolated voxels 5 mm above the bone (tissue, not shadow, below them) move no
+    bone surface; a reconstruction whose gray values are all 0.7 times the truth's finds
+    the same bone surface by its own threshold, where one gray for both finds none."""
+    truth = phantom.data
+    bone_top = first_bone_depth(truth.astype(float), 1e-3, PHANTOM_BONE, 0.35 * np.median(truth[truth > 0]))
+    i, j = np.nonzero(np.isfinite(bone_top))
+    k = np.round(bone_top[i, j] / 1e-3).astype(int) + 5
+    speckled = truth.copy()
+    speckled[i[::3], j[::3], k[::3]] = 255
+    peaks = compare(Volume(speckled, phantom.spacing, phantom.origin), phantom, bone_gray=PHANTOM_BONE)
+    assert peaks["bone_columns"] > 100 and peaks["bone_found_fraction"] == 1.0 and peaks["bone_surface_within_1mm"] == 1.0
+    assert peaks["bone_surface_median_mm"] == 0.0
+    dim = Volume(np.round(truth * 0.7).astype(np.uint8), phantom.spacing, phantom.origin)
+    own = compare(dim, phantom)
+    assert own["bone_gray_reconstructed"] == pytest.approx(0.7 * own["bone_gray"], abs=1.0)
+    assert own["bone_columns_truth"] > 100 and own["bone_found_fraction"] == 1.0 and own["bone_surface_within_1mm"] == 1.0
+    assert compare(dim, phantom, bone_gray=PHANTOM_BONE)["bone_found_fraction"] == 0.0
 
 
 def test_eval_acquired_runs_the_same_starts_on_truth_and_patient(phantom, tmp_path):
