@@ -49,3 +49,15 @@ def test_agent_name_says_the_reward_it_was_trained_with(agent: Path) -> None:
         assert conf is True, f"{agent.name}: config.json has conf={conf}"
     if "noconf" in parts:
         assert conf is False, f"{agent.name}: config.json has conf={conf}"
+
+
+@pytest.mark.parametrize("agent", [p for p in AGENTS if (p / "config.json").exists()], ids=lambda p: p.name)
+def test_agent_name_says_the_robot_it_was_trained_with(agent: Path) -> None:
+    """A folder named ``...-iiwa-...`` was trained (its RL phase) with the arm in the loop,
+    one named ``...-none-...`` with ``robot="none"``."""
+    robot = json.loads((agent / "config.json").read_text()).get("robot")
+    parts = agent.name.split("-")
+    if "iiwa" in parts:
+        assert robot == "iiwa", f"{agent.name}: config.json has robot={robot!r}"
+    if "none" in parts:
+        assert robot == "none", f"{agent.name}: config.json has robot={robot!r}"
