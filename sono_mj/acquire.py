@@ -71,7 +71,7 @@ PAPER_IMPEDANCE = {"k_tangential": 2000.0, "k_normal": 50.0, "press_force": 5.0}
 #: reaches the 99th percentile) ...
 BONE_QUANTILE = 0.995
 #: ... if the tissue from this far to this far below it (mm) is acoustic shadow: its mean gray is under
-#: ``SHADOW_FRACTION`` times the volume's median non-zero gray. Bone reflects nearly all the sound, so the
+#: ``SHADOW_FRACTION`` times the volume's median gray where both fill. Bone reflects nearly all the sound, so the
 #: column below its echo is dark; a speckle peak has tissue below it.
 SHADOW_MM = (3.0, 10.0)
 SHADOW_FRACTION = 0.35
