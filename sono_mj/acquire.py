@@ -347,10 +347,10 @@ def compare(reconstructed: Volume, truth: Volume, bone_gray: float | None = None
     dz = reconstructed.spacing[2]
     heights, thresholds = [], []
     for data in (ours, expected):
-        filled = np.where(both, data, 0)
-        thresholds.append(bone_threshold(data[both], bone_gray, bone_quantile) if both.any() else float("nan"))
-        shadow = SHADOW_FRACTION * float(np.median(data[both])) if both.any() else 0.0
-        heights.append(first_bone_depth(filled, dz, thresholds[-1], shadow))
+        values = data[both]
+        thresholds.append(bone_threshold(values, bone_gray, bone_quantile) if values.size else float("nan"))
+        shadow = SHADOW_FRACTION * float(np.median(values)) if values.size else 0.0
+        heights.append(first_bone_depth(np.where(both, data, 0), dz, thresholds[-1], shadow))
     h_ours, h_truth = heights
     diff = np.abs(h_ours - h_truth)[np.isfinite(h_ours) & np.isfinite(h_truth)] * 1e3
     truth_columns = int(np.isfinite(h_truth).sum())

@@ -39,25 +39,18 @@ def test_agent_loads_with_its_training_image_size(agent: Path) -> None:
         assert action == int(net.eval()(torch.from_numpy(obs[None])).argmax())
 
 
-@pytest.mark.parametrize("agent", [p for p in AGENTS if (p / "config.json").exists()], ids=lambda p: p.name)
-def test_agent_name_says_the_reward_it_was_trained_with(agent: Path) -> None:
-    """A folder named ``...-conf-...`` was trained with the confidence-aware reward, one named
-    ``...-noconf-...`` without it (the README and docs cite the networks by these names)."""
-    conf = json.loads((agent / "config.json").read_text()).get("conf")
-    parts = agent.name.split("-")
-    if "conf" in parts:
-        assert conf is True, f"{agent.name}: config.json has conf={conf}"
-    if "noconf" in parts:
-        assert conf is False, f"{agent.name}: config.json has conf={conf}"
+#: A part of an agent's folder name and the config.json field and value it stands for
+#: (the README and docs cite the networks by these names).
+NAME_PARTS = {"conf": ("conf", True), "noconf": ("conf", False), "iiwa": ("robot", "iiwa"), "none": ("robot", "none")}
 
 
 @pytest.mark.parametrize("agent", [p for p in AGENTS if (p / "config.json").exists()], ids=lambda p: p.name)
-def test_agent_name_says_the_robot_it_was_trained_with(agent: Path) -> None:
-    """A folder named ``...-iiwa-...`` was trained (its RL phase) with the arm in the loop,
-    one named ``...-none-...`` with ``robot="none"``."""
-    robot = json.loads((agent / "config.json").read_text()).get("robot")
-    parts = agent.name.split("-")
-    if "iiwa" in parts:
-        assert robot == "iiwa", f"{agent.name}: config.json has robot={robot!r}"
-    if "none" in parts:
-        assert robot == "none", f"{agent.name}: config.json has robot={robot!r}"
+def test_agent_name_says_how_it_was_trained(agent: Path) -> None:
+    """A folder named ``...-conf-...`` / ``...-noconf-...`` was trained with / without the
+    confidence-aware reward, one named ``...-iiwa-...`` / ``...-none-...`` (its RL phase)
+    with the arm in the loop / with ``robot="none"``."""
+    config = json.loads((agent / "config.json").read_text())
+    for part in agent.name.split("-"):
+        if part in NAME_PARTS:
+            field, value = NAME_PARTS[part]
+            assert config.get(field) == value, f"{agent.name}: config.json has {field}={config.get(field)!r}"
