@@ -106,6 +106,8 @@ def test_bone_threshold_rule():
     for bad in ({"bone_gray": 0.0}, {"bone_gray": float("nan")}, {"bone_quantile": 1.0}):
         with pytest.raises(ConfigurationError, match="bone_"):
             bone_threshold(truth, **bad)
+    with pytest.raises(ConfigurationError, match="no non-zero gray value"):
+        bone_threshold(np.zeros(5))  # e.g. a reconstruction that covers none of the truth
 
 
 def test_bone_echo_is_a_bright_voxel_with_acoustic_shadow_below():
