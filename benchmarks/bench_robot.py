@@ -246,14 +246,14 @@ def contact_models(volumes: int = 3, actions: int = 40) -> dict:
     settled contact force range (N); the face centre's normal offset from the skin (mm, range);
     contact loss during the moves (``contact_lost_ms``: moves with any, the longest, the sum)
     and settled contact loss (``contact_lost`` events); the median CPU time per move (ms) and
-    the face's ratio to the tip. The moves of the tilt sequences are reported separately too."""
+    the face's ratio to the tip; the moves the face re-aimed. The moves of the tilt sequences are reported separately too."""
     from sono_mj.backends import make_backend
     from sono_mj.env import default_volumes
     from sono_mj.surface import extract_surface
 
     rng = np.random.default_rng(0)
     models = ("tip", "face")
-    rec = {m: {k: [] for k in ("tang", "deg", "force", "normal", "lost", "cpu", "event", "tilt", "status")} for m in models}
+    rec = {m: {k: [] for k in ("tang", "deg", "force", "normal", "lost", "cpu", "event", "tilt", "status", "reaims")} for m in models}
     for volume in default_volumes("intra", "test", voxel_mm=1.0)[:volumes]:
         surface = extract_surface(volume)
         backends = {m: make_backend("iiwa", check_reachability=False, probe_contact=m) for m in models}
@@ -270,6 +270,7 @@ def contact_models(volumes: int = 3, actions: int = 40) -> dict:
                     info = backend.move(commanded).info
                     r["cpu"].append(time.process_time() - c)
                     r["status"].append(info["robot_status"])
+                    r["reaims"].append(info.get("reaims", 0))
                     if info["robot_status"] != "ok":
                         continue
                     r["tang"].append(info["tangential_error_mm"])
@@ -285,7 +286,7 @@ def contact_models(volumes: int = 3, actions: int = 40) -> dict:
     for m in models:
         r = {k: np.asarray(v) for k, v in rec[m].items()}
         row = {"moves": int(len(r["status"])), "ok": int((r["status"] == "ok").sum()),
-               "cpu_ms_median": _median_ms(list(r["cpu"]))}
+               "cpu_ms_median": _median_ms(list(r["cpu"])), "reaimed_moves": int((r["reaims"] > 0).sum())}
         for label, sel in (("all", np.ones(len(r["tang"]), bool)), ("tilt_slide", r["tilt"])):
             row[label] = {
                 "moves": int(sel.sum()),

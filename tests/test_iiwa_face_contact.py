@@ -198,3 +198,40 @@ def test_sliding_the_face_drags_gel_friction(face, monkeypatch):
     mu = SceneOptions().contact_friction
     assert max(ratios) == pytest.approx(mu, abs=0.01)  # slipping: on the cone
     assert max(ratios) <= mu + 1e-3 and np.median(ratios) > 0.3 * mu
+
+
+def _tilt_and_slide_on_the_cohort() -> tuple[list[float], int]:
+    """The tilt test of tests/test_iiwa_tracking.py on a cohort back with the face model:
+    tangential errors (mm) of its 40 moves and the re-aims they took."""
+    from sono_mj.task import apply_action
+    from tests.test_iiwa_tracking import load, random_start
+
+    volume, surface = load("cohort")
+    backend = make_backend("iiwa", probe_contact="face")
+    backend.load(volume, surface)
+    rng = np.random.default_rng(7)
+    errors, reaims = [], 0
+    for action in (4, 5, 6, 7):
+        commanded = random_start(volume, surface, rng)
+        assert backend.reset(commanded, rng).status == "ok"
+        for move in [action] * 6 + [0, 2, 1, 3]:
+            commanded, _ = apply_action(commanded, move, 5e-3, np.deg2rad(5.0), surface)
+            result = backend.move(commanded)
+            assert result.status == "ok", result.info
+            errors.append(result.info["tangential_error_mm"])
+            reaims += result.info["reaims"]
+    backend.close()
+    return errors, reaims
+
+
+def test_the_face_is_reaimed_onto_the_commanded_point(monkeypatch):
+    """Tilted 30 deg from upright on the cohort's sloped back (up to 48 deg to the skin
+    normal) and sliding, the face's friction leaves its beam up to ~1 mm off the commanded
+    point; the re-aim brings every move within the 0.5 mm of the tracking bar."""
+    import sono_mj.backends.iiwa as iiwa
+
+    errors, reaims = _tilt_and_slide_on_the_cohort()
+    assert max(errors) < 0.5 and reaims > 0
+    monkeypatch.setattr(iiwa, "REAIM_TRIES", 0)  # the control: without it the same moves miss
+    errors, reaims = _tilt_and_slide_on_the_cohort()
+    assert max(errors) > 0.8 and reaims == 0

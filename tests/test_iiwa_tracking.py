@@ -166,11 +166,12 @@ def test_every_action_at_every_step_size_tracks_the_command(scene):
 def test_tilts_up_to_30_deg_in_every_direction(scene, request):
     volume, surface, backend = scene
     if backend.probe_contact == "face":
-        # Measured on this cohort back (the 40 moves below): tilted up to 30 deg against the
-        # sloped skin, then sliding 5 mm, the face's beam enters the skin up to 1.05 mm off
-        # the commanded point (median 0.22 mm; the tip: at most 0.25 mm, but it drops
-        # contact in every move): the known limit of docs/robot.md's contact-model rows.
-        request.applymarker(pytest.mark.xfail(strict=True, reason="face contact: tangential error > 0.5 mm when tilted 30 deg and sliding on the cohort"))
+        # Measured on this cohort back (the 40 moves below): tilted 30 deg from upright on
+        # the sloped skin (up to 48 deg to its normal), then sliding 5 mm, the re-aimed face
+        # tracks within 0.29 mm (1.05 mm without the re-aim: tests/test_iiwa_face_contact.py),
+        # but presses up to 6.14 N in the sequence at 46-48 deg to the normal: the known limit
+        # of docs/robot.md's contact-model rows.
+        request.applymarker(pytest.mark.xfail(strict=True, reason="face contact: force > 6 N at 46-48 deg to the skin normal on the cohort"))
     rng = np.random.default_rng(7)
     for action in (4, 5, 6, 7):  # +-theta about x_P, +-theta about y_P
         commanded = random_start(volume, surface, rng)

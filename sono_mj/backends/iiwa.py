@@ -115,6 +115,15 @@ FLOAT_DOWN, FLOAT_UP = 2e-3, 1e-4
 #: FLOAT_UP of the face model (m): its soft contact and the rest height predicted on the skin
 #: under 21 spheres leave a few tenths of a millimetre to the force control.
 FLOAT_UP_FACE = 1e-3
+#: Face model: a settled beam entry this far (m) off the commanded skin point (tangentially) is
+#: re-aimed: the move's target shifted by the miss, a short move and settle from where it stands
+#: (the face's friction and its rest on a curved skin leave up to ~1 mm after tilts of 30 deg) ...
+REAIM_TOLERANCE = 0.3e-3
+#: ... at most this many times per move, each by this fraction of the miss (a full step
+#: overshoots where the face breaks loose of its friction; on the tilt-and-slide moves of
+#: tests/test_iiwa_face_contact.py gain 1 with 2 tries left 0.78 mm, 0.7 with 3 tries 0.29 mm).
+REAIM_TRIES = 3
+REAIM_GAIN = 0.7
 #: Joint-7 room (rad) below which the reachability check does not require 30 deg tilts.
 J7_ROOM = 0.25
 #: A reset looks at the wrist-flipped configurations when joint 7 has less room than this (rad)
@@ -590,7 +599,7 @@ class IiwaBackend:
         """
         self._require_loaded()
         start = self._check_pose(start)
-        self._violation, self._steps = None, 0
+        self._violation, self._steps, self._reaims = None, 0, 0
         best = None
         seed = self._seed(start)
         foot = self._foot(start)
@@ -644,7 +653,7 @@ class IiwaBackend:
         commanded = self._check_pose(commanded)
         if self._valid is None:
             return self.reset(commanded)
-        self._violation, self._steps = None, 0
+        self._violation, self._steps, self._reaims = None, 0, 0
         q_start = self.ctrl.q
         site = self.ctrl.site_pose()
         current, goal = self._site_foot(site), self._foot(commanded)
@@ -665,9 +674,53 @@ class IiwaBackend:
             if failure:
                 self._restore_valid()
                 return self._result(commanded, failure, res, lost)
+            res, lost, failure = self._reaim(commanded, goal, res, lost)
+            if failure:
+                self._restore_valid()
+                return self._result(commanded, failure, res, lost)
         self._commanded = commanded
         self._save_valid()
         return self._result(commanded, "ok", res, lost)
+
+    def _tangential_miss(self, commanded: ProbePose) -> np.ndarray:
+        """Commanded skin point minus the settled beam entry, in the skin's tangent plane there (m)."""
+        mujoco.mj_forward(self.model, self.data)
+        site = self.ctrl.site_pose()
+        miss = commanded.position - self._beam_entry(site.position, site.z_axis)
+        n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))
+        return miss - float(miss @ n) * n
+
+    def _reaim(self, commanded: ProbePose, goal: ProbePose, res: IKResult, lost: float) -> tuple[IKResult, float, str]:
+        """Face model: while the settled beam enters the skin more than ``REAIM_TOLERANCE``
+        off ``commanded`` (tangentially), aim the foot ``goal`` by the miss ``m``
+        (``goal <- goal + m`` on the skin; a fixed-point step on the physics' own error) and
+        make the short move there, at most ``REAIM_TRIES`` times. Stops at an aim the IK
+        cannot reach cleanly (the arm stays where it settled). Returns the last IK result,
+        the longest contact loss so far and a failure status ("" when valid); the count is
+        ``self._reaims``."""
+        self._reaims = 0
+        if self.options.probe_contact != "face":
+            return res, lost, ""
+        for _ in range(REAIM_TRIES):
+            miss = self._tangential_miss(commanded)
+            if float(np.linalg.norm(miss)) <= REAIM_TOLERANCE:
+                break
+            p = goal.position + REAIM_GAIN * miss
+            p[2] = self.fast.height(float(p[0]), float(p[1]))
+            aim = goal.with_position(p)
+            q_now = self.ctrl.q
+            again = self.ik.solve(self._ik_target(aim), q_now, max_iters=self.ik_iterations)
+            if self._failure_status(aim, again) != "ok":
+                break
+            here = self._site_foot(self.ctrl.site_pose())
+            unstable, lost_again = self._trajectory(here, aim, np.stack([q_now, again.q]))
+            lost = max(lost, lost_again)
+            self._reaims += 1
+            failure = self._settled_failure(unstable)
+            if failure:
+                return again, lost, failure
+            goal, res = aim, again
+        return res, lost, ""
 
     def _write_joints(self, q: np.ndarray, commanded: ProbePose) -> None:
         """Kinematic option: the joints are set to ``q`` (no physics)."""
@@ -1370,7 +1423,7 @@ class IiwaBackend:
         vias = [self._check_pose(p) for p in poses]
         if not vias:
             raise PoseError("IiwaBackend.move_along: poses is empty")
-        self._violation, self._steps = None, 0
+        self._violation, self._steps, self._reaims = None, 0, 0
         knots, knot_poses = self._path_knots(vias)
         skin = np.array([[p.position[0], p.position[1], self.fast.height(p.position[0], p.position[1])] for p in knot_poses])
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(skin, axis=0), axis=1))]
@@ -1496,6 +1549,7 @@ class IiwaBackend:
             "robot_status": status,
             "dynamics": self.dynamics,
             "reconfigured": False,
+            "reaims": self._reaims,
             "reconfigurations": self._reconfigurations,
             "failure": dict(self._violation) if self._violation is not None and status != "ok" else None,
             "physics_steps": self._steps,
