@@ -173,11 +173,25 @@ class ProbeNavEnv(gym.Env):
             self._surfaces[index] = extract_surface(self.get_volume(index))
         return self._surfaces[index]
 
+    def _checked_probabilities(self, probabilities: Any) -> np.ndarray:
+        p = np.asarray(probabilities, dtype=np.float64)
+        if p.shape != (self.num_volumes,) or not np.all(np.isfinite(p)) or np.any(p < 0) or abs(float(p.sum()) - 1.0) > 1e-6:
+            raise ConfigurationError(f"options['volume_probabilities'] must be {self.num_volumes} non-negative numbers summing to 1, "
+                                     f"got shape {p.shape}, sum {float(np.nansum(p)):.6g}, min {float(np.nanmin(p)) if p.size else float('nan'):.6g}")
+        return p
+
     # -- gymnasium API ----------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode. ``options``: ``volume_index`` (the volume; default a uniform
+        draw), ``volume_probabilities`` (draw it from these instead, one per volume:
+        ``train.volume_priority``), ``start_pose`` (a :class:`ProbePose` or 4x4 matrix;
+        default the task's random start)."""
         super().reset(seed=seed)
         options = options or {}
         index = options.get("volume_index")
+        probabilities = options.get("volume_probabilities")
+        if index is None and probabilities is not None:
+            index = int(self.np_random.choice(self.num_volumes, p=self._checked_probabilities(probabilities)))
         if index is None:
             index = int(self.np_random.integers(self.num_volumes))
         if not 0 <= int(index) < self.num_volumes:

@@ -36,7 +36,10 @@ class ToyNavEnv(gym.Env):
         frame_stack: frames per observation.
         max_steps: step limit (truncation).
         mode: ``"train"`` ends at the goal; ``"test"`` only at the step limit.
-        length: number of cells.
+        length: number of cells (of volume 0).
+        num_volumes: tracks of ``length + 2 v`` cells, ``v = 0 .. num_volumes - 1``, drawn at
+            reset like ProbeNav-v0's volumes (``volume_index`` / ``volume_probabilities``
+            options); the longer a track, the more steps its far starts need.
         padding: ``"reset"`` repeats the first frame in the first stack, ``"zero"`` pads with zeros.
         **_: the ProbeNav-v0 keywords the toy does not use (robot, setting, ...).
     """
@@ -51,18 +54,20 @@ class ToyNavEnv(gym.Env):
         mode: str = "train",
         length: int = 7,
         padding: str = "reset",
+        num_volumes: int = 1,
         **_: Any,
     ) -> None:
         self.h, self.w = int(image_shape[0]), int(image_shape[1])
         self.k = int(frame_stack)
         self.max_steps = int(max_steps)
         self.mode = mode
-        self.length = int(length)
+        self.base_length = self.length = int(length)
         self.goal = self.length // 2
         self.padding = padding
         self.observation_space = spaces.Box(0, 255, (self.k, self.h, self.w), np.uint8)
         self.action_space = spaces.Discrete(10)
-        self.num_volumes = 1
+        self.num_volumes = int(num_volumes)
+        self.volume_index = 0
         self._pos = 0
         self._t = 0
         self._stack = np.zeros((self.k, self.h, self.w), np.uint8)
@@ -81,14 +86,24 @@ class ToyNavEnv(gym.Env):
             "event": event,
             "confidence": None,
             "step": self._t,
-            "volume_name": "toy",
+            "volume_name": f"toy{self.volume_index}",
+            "volume_index": self.volume_index,
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
+        options = options or {}
+        if "volume_index" in options:
+            self.volume_index = int(options["volume_index"])
+        elif "volume_probabilities" in options:
+            self.volume_index = int(self.np_random.choice(self.num_volumes, p=np.asarray(options["volume_probabilities"])))
+        elif self.num_volumes > 1:  # (one track draws nothing: the single-track runs stay as they were)
+            self.volume_index = int(self.np_random.integers(self.num_volumes))
+        self.length = self.base_length + 2 * self.volume_index
+        self.goal = self.length // 2
         starts = [i for i in range(self.length) if i != self.goal]
         self._pos = int(self.np_random.choice(starts))
-        if options and "start" in options:
+        if "start" in options:
             self._pos = int(options["start"])
         self._t = 0
         f = self._frame()
@@ -127,5 +142,9 @@ class ToyNavEnv(gym.Env):
         return {self.expert_action()}
 
 
+#: Three tracks (7, 9 and 11 cells), for the volume priority's tests.
+THREE_TRACKS_ID = f"tests.toy:{REGISTERED_ID.replace('-v0', 'Tracks-v0')}"
+
 if REGISTERED_ID not in gym.registry:
     gym.register(id=REGISTERED_ID, entry_point=ToyNavEnv)
+    gym.register(id=THREE_TRACKS_ID.split(":")[1], entry_point=ToyNavEnv, kwargs={"num_volumes": 3})

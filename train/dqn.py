@@ -69,6 +69,7 @@ from train.checkpoint import (atomic_torch_save, atomic_write_bytes, latest_chec
 from train.replay import ReplayMemory
 from train.schedules import epsilon_at, paper_lr_schedule
 from train.sononet import SonoNet16, count_parameters
+from train.volume_priority import VolumePriority
 
 TRAIN_SEEDS = 0  # purpose key of the training episodes' seeds (episode_seed)
 
@@ -171,6 +172,9 @@ class Config:
                                             type=float, nargs=2, metavar=("LOW", "HIGH"))
     extra_patients: int = _arg(0, "fresh virtual patients from the cohort generator beside the training volumes (never a test subject)")
     extra_scans: int = _arg(0, "further scans of each training subject beside the training volumes (never a test volume)")
+    volume_priority: float = _arg(0.0, "RL episodes draw their volume with this share in proportion to its recent failure rate, "
+                                  "the rest uniformly (train/volume_priority.py; 0: uniform, the paper)")
+    volume_priority_decay: float = _arg(0.25, "weight of the newest episode in a volume's failure-rate score (exponential average)")
     # -- learning curves on the test split (never used to pick a checkpoint)
     curve_interval: int = _arg(0, "interaction steps between learning-curve evaluations (0: none)")
     curve_volumes: int = _arg(4, "volumes per learning-curve point (x 3 seeded starts), test split and training volumes")
@@ -326,9 +330,14 @@ class Rollout:
     """Steps a vector environment with explicit, seeded resets, feeds a replay memory and
     keeps per-episode statistics.
 
-    Every environment's episode is a pure function of its reset seed and its actions, so
-    the state of a rollout is the episode counters plus the actions taken since each
-    environment's last reset; :meth:`restore` rebuilds the environments from that.
+    Every environment's episode is a pure function of its reset seed, its volume
+    probabilities and its actions, so the state of a rollout is the episode counters plus
+    the actions taken since each environment's last reset (and the probabilities it was
+    reset with); :meth:`restore` rebuilds the environments from that.
+
+    With ``priority`` (a :class:`~train.volume_priority.VolumePriority`, set by the trainer
+    for the RL phase) every finished episode updates its volume's score and every reset
+    draws the volume from the priority's probabilities; otherwise uniformly.
     """
 
     def __init__(self, envs: VectorEnv, seed: int, purpose: int = TRAIN_SEEDS, replay: ReplayMemory | None = None) -> None:
@@ -337,6 +346,41 @@ class Rollout:
         self.actions: list[list[int]] = [[] for _ in range(self.n)]
         self.stats: list[dict[str, float]] = [{} for _ in range(self.n)]
         self.obs: np.ndarray | None = None
+        self.priority: VolumePriority | None = None
+        self.reset_p: list[np.ndarray | None] = [None] * self.n  # the volume probabilities of each current episode
+
+    def _reset_options(self, mask: np.ndarray | None = None) -> dict[str, Any] | None:
+        """Options of a reset now (the same for every environment it resets), noting the
+        probabilities each reset environment drew its volume from."""
+        p = None if self.priority is None else self.priority.probabilities()
+        for i in range(self.n):
+            if mask is None or mask[i]:
+                self.reset_p[i] = p
+        options: dict[str, Any] = {} if mask is None else {"reset_mask": mask}
+        if p is not None:
+            options["volume_probabilities"] = p
+        return options or None
+
+    def _reset_each(self, seeds: list[int], mask: np.ndarray | None, ps: list[np.ndarray | None]) -> tuple[np.ndarray, list[Any]]:
+        """Reset the environments of ``mask`` (None: all), environment ``i`` with seed
+        ``seeds[i]`` and volume probabilities ``ps[i]``: one call per distinct ``ps[i]``
+        (they differ only when :meth:`restore` rebuilds episodes begun at different times).
+        Returns the observations and, per environment, the info of the call that reset it."""
+        chosen = np.ones(self.n, dtype=bool) if mask is None else mask
+        groups: dict[bytes | None, list[int]] = {}
+        for i in np.flatnonzero(chosen):
+            groups.setdefault(None if ps[i] is None else ps[i].tobytes(), []).append(int(i))
+        infos: list[Any] = [{} for _ in range(self.n)]
+        obs = None
+        for n_call, members in enumerate(groups.values()):
+            p = ps[members[0]]
+            options: dict[str, Any] = {} if p is None else {"volume_probabilities": p}
+            if mask is not None or n_call > 0:  # a full reset first, then the others again
+                options["reset_mask"] = np.isin(np.arange(self.n), members)
+            obs, info = self.envs.reset(seed=seeds, options=options or None)
+            for i in members:
+                infos[i] = info
+        return obs, infos
 
     def _seeds(self) -> list[int]:
         return [episode_seed(self.purpose, self.seed, i, int(self.episode[i])) for i in range(self.n)]
@@ -353,7 +397,7 @@ class Rollout:
 
     def reset(self) -> np.ndarray:
         """Start episode 0 of every environment."""
-        obs, info = self.envs.reset(seed=self._seeds())
+        obs, info = self.envs.reset(seed=self._seeds(), options=self._reset_options())
         for i in range(self.n):
             self._begin(i, obs, info)
         self.obs = obs
@@ -363,7 +407,7 @@ class Rollout:
         """End every environment's current episode here (nothing is stored for it) and
         begin its next one: the first RL episode does not continue an expert's episode."""
         self.episode += 1
-        obs, info = self.envs.reset(seed=self._seeds())
+        obs, info = self.envs.reset(seed=self._seeds(), options=self._reset_options())
         for i in range(self.n):
             self._begin(i, obs, info)
         self.obs = obs
@@ -406,11 +450,14 @@ class Rollout:
                     "event": str(_info_value(info, "event", i, "")),
                     "improvement_per_step": st["improvement"] / max(st["length"], 1),
                     "confidence": st["conf_sum"] / st["conf_n"] if st["conf_n"] else None,
+                    "volume_index": int(_info_value(info, "volume_index", i, -1)),
                 })
+                if self.priority is not None:
+                    self.priority.update(finished[-1]["volume_index"], finished[-1]["success"])
         done = np.logical_or(terminated, truncated)
         if done.any():
             self.episode[done] += 1
-            next_obs, rinfo = self.envs.reset(seed=self._seeds(), options={"reset_mask": done})
+            next_obs, rinfo = self.envs.reset(seed=self._seeds(), options=self._reset_options(done))
             for i in np.flatnonzero(done):
                 self._begin(int(i), next_obs, rinfo)
         self.obs = next_obs
@@ -418,7 +465,9 @@ class Rollout:
 
     def state_dict(self) -> dict[str, Any]:
         return {"episode": self.episode.copy(), "actions": [list(a) for a in self.actions],
-                "stats": copy.deepcopy(self.stats), "obs": None if self.obs is None else self.obs.copy()}
+                "stats": copy.deepcopy(self.stats), "obs": None if self.obs is None else self.obs.copy(),
+                "reset_p": [None if p is None else p.copy() for p in self.reset_p],
+                "priority": None if self.priority is None else self.priority.state_dict()}
 
     def restore(self, state: dict[str, Any]) -> bool:
         """Rebuild the environments' current episodes by replaying their seeds and actions.
@@ -433,16 +482,24 @@ class Rollout:
         horizon = max(lengths)
         begin = [horizon - n for n in lengths]
         seeds = self._seeds()
+        saved_p = state.get("reset_p") or [None] * self.n
+        if self.priority is not None and state.get("priority") is not None:
+            self.priority.load_state_dict(state["priority"])
         throwaway = [episode_seed(99, self.seed, i, 0) for i in range(self.n)]
-        obs, _ = self.envs.reset(seed=[seeds[i] if begin[i] == 0 else throwaway[i] for i in range(self.n)])
+
+        def ps(real: Sequence[bool]) -> list[np.ndarray | None]:  # a throw-away episode draws uniformly
+            return [saved_p[i] if real[i] else None for i in range(self.n)]
+
+        first = [begin[i] == 0 for i in range(self.n)]
+        obs, _ = self._reset_each([seeds[i] if first[i] else throwaway[i] for i in range(self.n)], None, ps(first))
         for t in range(horizon):
             acts = np.array([history[i][t - begin[i]] if t >= begin[i] else 0 for i in range(self.n)])
             obs, _, term, trunc, _ = self.envs.step(acts)
             start_now = np.array([begin[i] == t + 1 for i in range(self.n)])
             again = start_now | term | trunc
             if again.any():
-                obs, _ = self.envs.reset(seed=[seeds[i] if start_now[i] else throwaway[i] for i in range(self.n)],
-                                         options={"reset_mask": again})
+                obs, _ = self._reset_each([seeds[i] if start_now[i] else throwaway[i] for i in range(self.n)], again, ps(start_now))
+        self.reset_p = [None if p is None else np.asarray(p, dtype=np.float64).copy() for p in saved_p]
         self.actions = history
         self.stats = copy.deepcopy(state["stats"])
         self.obs = obs
@@ -833,6 +890,11 @@ def train(cfg: Config) -> dict[str, Any]:
     if max(cfg.press_force) > 0 and cfg.robot != "none":
         raise SystemExit(f"--press-force is the robot-free simulator's press; --robot {cfg.robot} presses with its own "
                          "(the iiwa's press_force option, 5 N)")
+    if not 0.0 <= cfg.volume_priority <= 1.0 or not 0.0 < cfg.volume_priority_decay <= 1.0:
+        raise SystemExit(f"--volume-priority must be in [0, 1] and --volume-priority-decay in (0, 1], "
+                         f"got {cfg.volume_priority} and {cfg.volume_priority_decay}")
+    if cfg.volume_priority > 0 and cfg.actors > 0:
+        raise SystemExit("--volume-priority draws each reset's volume in the learner's own rollout; it does not go with --actors")
     if cfg.imitation:
         check_imitation(cfg)
     run_dir = Path(cfg.run_dir or cfg.default_run_dir())
@@ -886,6 +948,9 @@ def train(cfg: Config) -> dict[str, Any]:
     recent: list[dict[str, Any]] = []  # last finished training episodes (progress bar)
     rollout = Rollout(envs, seed=cfg.seed, purpose=TRAIN_SEEDS, replay=replay) if pool is None else pool.attach(replay)
     collect = collect_step if pool is None else pool.collect
+    # RL episodes only: the expert's demonstrations succeed everywhere and would say nothing
+    priority = (VolumePriority(int(envs.get_attr("num_volumes")[0]), cfg.volume_priority, cfg.volume_priority_decay)
+                if cfg.volume_priority > 0 else None)
 
     if ckpt_path is not None:
         state, saved_replay = load_checkpoint(ckpt_path, map_location=device)
@@ -893,6 +958,8 @@ def train(cfg: Config) -> dict[str, Any]:
         target_net.load_state_dict(state["target_net"])
         optimizer.load_state_dict(state["optimizer"])
         c.update(state["counters"])
+        if c["phase"] == "rl":
+            rollout.priority = priority
         set_rng_state(state["rng"])
         act_rng.bit_generator.state = state["act_rng"]
         if "aug_rng" in state:
@@ -930,6 +997,10 @@ def train(cfg: Config) -> dict[str, Any]:
                 w.add_scalar(f"{prefix}/{key}", float(ep[key]), step)
             if ep["confidence"] is not None:
                 w.add_scalar(f"{prefix}/confidence", ep["confidence"], step)
+        if finished and rollout.priority is not None:
+            p = rollout.priority.probabilities()
+            w.add_scalar("volume_priority/max_probability_x_volumes", float(p.max() * p.size), step)
+            w.add_scalar("volume_priority/mean_failure_score", float(rollout.priority.scores.mean()), step)
 
     with _StopFlag() as stop:
         # -- line 1: demonstrations of the expert fill the replay memory
@@ -969,6 +1040,7 @@ def train(cfg: Config) -> dict[str, Any]:
                 replay.keep_last(cfg.demo_init)
                 c["transitions"] = min(c["transitions"], cfg.demo_init)
                 target_net.load_state_dict(q_net.state_dict())
+                rollout.priority = priority
                 obs = rollout.restart()
                 c["phase"] = "rl"
                 checkpoint(f"step_{0:09d}")
@@ -1064,6 +1136,8 @@ def train(cfg: Config) -> dict[str, Any]:
     summary: dict[str, Any] = {"run_dir": str(run_dir), "counters": dict(c), "stopped_early": stopped}
     if cfg.imitation:
         summary["imitation"] = imitation_summary(run_dir / IMITATION_DIR)
+    if priority is not None:  # where the RL episodes went
+        summary["volume_priority"] = {"episodes": priority.episodes.tolist(), "failure_scores": priority.scores.round(4).tolist()}
     if not stopped:
         atomic_torch_save({"net_config": q_net.config(), "state_dict": q_net.state_dict(),
                            "image_shape": list(cfg.image_shape), "frame_stack": cfg.frame_stack}, run_dir / "q_network.pt")
