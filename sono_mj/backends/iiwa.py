@@ -693,7 +693,7 @@ class IiwaBackend:
     def _reaim(self, commanded: ProbePose, goal: ProbePose, res: IKResult, lost: float) -> tuple[IKResult, float, str]:
         """Face model: while the settled beam enters the skin more than ``REAIM_TOLERANCE``
         off ``commanded`` (tangentially), aim the foot ``goal`` by the miss ``m``
-        (``goal <- goal + m`` on the skin; a fixed-point step on the physics' own error) and
+        (``goal <- goal + REAIM_GAIN m`` on the skin: a damped fixed-point step on the physics' own error) and
         make the short move there, at most ``REAIM_TRIES`` times. Stops at an aim the IK
         cannot reach cleanly (the arm stays where it settled). Returns the last IK result,
         the longest contact loss so far and a failure status ("" when valid); the count is
