@@ -997,10 +997,10 @@ def train(cfg: Config) -> dict[str, Any]:
                 w.add_scalar(f"{prefix}/{key}", float(ep[key]), step)
             if ep["confidence"] is not None:
                 w.add_scalar(f"{prefix}/confidence", ep["confidence"], step)
-        if finished and rollout.priority is not None:
-            p = rollout.priority.probabilities()
+        if finished and priority is not None and prefix != "demo":  # the RL phase's draws
+            p = priority.probabilities()
             w.add_scalar("volume_priority/max_probability_x_volumes", float(p.max() * p.size), step)
-            w.add_scalar("volume_priority/mean_failure_score", float(rollout.priority.scores.mean()), step)
+            w.add_scalar("volume_priority/mean_failure_score", float(priority.scores.mean()), step)
 
     with _StopFlag() as stop:
         # -- line 1: demonstrations of the expert fill the replay memory
