@@ -69,7 +69,7 @@ from train.checkpoint import (atomic_torch_save, atomic_write_bytes, latest_chec
 from train.replay import ReplayMemory
 from train.schedules import epsilon_at, paper_lr_schedule
 from train.sononet import SonoNet16, count_parameters
-from train.volume_priority import VolumePriority
+from train.volume_priority import VolumePriority, check_priority
 
 TRAIN_SEEDS = 0  # purpose key of the training episodes' seeds (episode_seed)
 
@@ -361,26 +361,23 @@ class Rollout:
             options["volume_probabilities"] = p
         return options or None
 
-    def _reset_each(self, seeds: list[int], mask: np.ndarray | None, ps: list[np.ndarray | None]) -> tuple[np.ndarray, list[Any]]:
+    def _reset_each(self, seeds: list[int], mask: np.ndarray | None, ps: list[np.ndarray | None]) -> np.ndarray:
         """Reset the environments of ``mask`` (None: all), environment ``i`` with seed
         ``seeds[i]`` and volume probabilities ``ps[i]``: one call per distinct ``ps[i]``
         (they differ only when :meth:`restore` rebuilds episodes begun at different times).
-        Returns the observations and, per environment, the info of the call that reset it."""
+        Returns the observations."""
         chosen = np.ones(self.n, dtype=bool) if mask is None else mask
         groups: dict[bytes | None, list[int]] = {}
         for i in np.flatnonzero(chosen):
             groups.setdefault(None if ps[i] is None else ps[i].tobytes(), []).append(int(i))
-        infos: list[Any] = [{} for _ in range(self.n)]
         obs = None
         for n_call, members in enumerate(groups.values()):
             p = ps[members[0]]
             options: dict[str, Any] = {} if p is None else {"volume_probabilities": p}
             if mask is not None or n_call > 0:  # a full reset first, then the others again
                 options["reset_mask"] = np.isin(np.arange(self.n), members)
-            obs, info = self.envs.reset(seed=seeds, options=options or None)
-            for i in members:
-                infos[i] = info
-        return obs, infos
+            obs, _ = self.envs.reset(seed=seeds, options=options or None)
+        return obs
 
     def _seeds(self) -> list[int]:
         return [episode_seed(self.purpose, self.seed, i, int(self.episode[i])) for i in range(self.n)]
@@ -491,14 +488,14 @@ class Rollout:
             return [saved_p[i] if real[i] else None for i in range(self.n)]
 
         first = [begin[i] == 0 for i in range(self.n)]
-        obs, _ = self._reset_each([seeds[i] if first[i] else throwaway[i] for i in range(self.n)], None, ps(first))
+        obs = self._reset_each([seeds[i] if first[i] else throwaway[i] for i in range(self.n)], None, ps(first))
         for t in range(horizon):
             acts = np.array([history[i][t - begin[i]] if t >= begin[i] else 0 for i in range(self.n)])
             obs, _, term, trunc, _ = self.envs.step(acts)
             start_now = np.array([begin[i] == t + 1 for i in range(self.n)])
             again = start_now | term | trunc
             if again.any():
-                obs, _ = self._reset_each([seeds[i] if start_now[i] else throwaway[i] for i in range(self.n)], again, ps(start_now))
+                obs = self._reset_each([seeds[i] if start_now[i] else throwaway[i] for i in range(self.n)], again, ps(start_now))
         self.reset_p = [None if p is None else np.asarray(p, dtype=np.float64).copy() for p in saved_p]
         self.actions = history
         self.stats = copy.deepcopy(state["stats"])
@@ -890,9 +887,10 @@ def train(cfg: Config) -> dict[str, Any]:
     if max(cfg.press_force) > 0 and cfg.robot != "none":
         raise SystemExit(f"--press-force is the robot-free simulator's press; --robot {cfg.robot} presses with its own "
                          "(the iiwa's press_force option, 5 N)")
-    if not 0.0 <= cfg.volume_priority <= 1.0 or not 0.0 < cfg.volume_priority_decay <= 1.0:
-        raise SystemExit(f"--volume-priority must be in [0, 1] and --volume-priority-decay in (0, 1], "
-                         f"got {cfg.volume_priority} and {cfg.volume_priority_decay}")
+    try:  # before any work, not once the environments stand
+        check_priority(cfg.volume_priority, cfg.volume_priority_decay)
+    except ConfigurationError as error:
+        raise SystemExit(str(error)) from None
     if cfg.volume_priority > 0 and cfg.actors > 0:
         raise SystemExit("--volume-priority draws each reset's volume in the learner's own rollout; it does not go with --actors")
     if cfg.imitation:

@@ -31,16 +31,21 @@ import numpy as np
 from sono_mj.exceptions import ConfigurationError
 
 
+def check_priority(lam: float, decay: float) -> None:
+    """Refuse a share ``lam`` outside [0, 1] or a score weight ``decay`` outside (0, 1]."""
+    if not 0.0 <= lam <= 1.0:
+        raise ConfigurationError(f"--volume-priority must be in [0, 1], got {lam}")
+    if not 0.0 < decay <= 1.0:
+        raise ConfigurationError(f"--volume-priority-decay must be in (0, 1], got {decay}")
+
+
 class VolumePriority:
     """Failure-rate scores of ``num_volumes`` volumes and the draw probabilities they give."""
 
     def __init__(self, num_volumes: int, lam: float, decay: float) -> None:
         if num_volumes < 1:
             raise ConfigurationError(f"volume priority needs at least one volume, got {num_volumes}")
-        if not 0.0 <= lam <= 1.0:
-            raise ConfigurationError(f"--volume-priority must be in [0, 1], got {lam}")
-        if not 0.0 < decay <= 1.0:
-            raise ConfigurationError(f"--volume-priority-decay must be in (0, 1], got {decay}")
+        check_priority(lam, decay)
         self.lam, self.decay = float(lam), float(decay)
         self.scores = np.ones(num_volumes, dtype=np.float64)
         self.episodes = np.zeros(num_volumes, dtype=np.int64)

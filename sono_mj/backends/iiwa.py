@@ -682,13 +682,20 @@ class IiwaBackend:
         self._save_valid()
         return self._result(commanded, "ok", res, lost)
 
-    def _tangential_miss(self, commanded: ProbePose) -> np.ndarray:
-        """Commanded skin point minus the settled beam entry, in the skin's tangent plane there (m)."""
-        mujoco.mj_forward(self.model, self.data)
-        site = self.ctrl.site_pose()
-        miss = commanded.position - self._beam_entry(site.position, site.z_axis)
+    def _achieved(self, site: ProbePose) -> ProbePose:
+        """The pose the image and the task's errors are defined at: the probe frame ``site``,
+        for the face model moved to where its central beam enters the skin (the coupling point)."""
+        if self.options.probe_contact != "face":
+            return site
+        return site.with_position(self._beam_entry(site.position, site.z_axis))
+
+    def _skin_offset(self, commanded: ProbePose, achieved: ProbePose) -> tuple[np.ndarray, float, np.ndarray]:
+        """``achieved - commanded`` split at the commanded skin point: its part in the tangent
+        plane (m, vector), its signed part along the outward normal ``n`` (m), and ``n``."""
+        dp = achieved.position - commanded.position
         n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))
-        return miss - float(miss @ n) * n
+        normal = float(dp @ n)
+        return dp - normal * n, normal, n
 
     def _reaim(self, commanded: ProbePose, goal: ProbePose, res: IKResult, lost: float) -> tuple[IKResult, float, str]:
         """Face model: while the settled beam enters the skin more than ``REAIM_TOLERANCE``
@@ -698,11 +705,12 @@ class IiwaBackend:
         cannot reach cleanly (the arm stays where it settled). Returns the last IK result,
         the longest contact loss so far and a failure status ("" when valid); the count is
         ``self._reaims``."""
-        self._reaims = 0
         if self.options.probe_contact != "face":
             return res, lost, ""
         for _ in range(REAIM_TRIES):
-            miss = self._tangential_miss(commanded)
+            # the settled state's kinematics are current: _settled_failure ran mj_forward
+            offset, _, _ = self._skin_offset(commanded, self._achieved(self.ctrl.site_pose()))
+            miss = -offset
             if float(np.linalg.norm(miss)) <= REAIM_TOLERANCE:
                 break
             p = goal.position + REAIM_GAIN * miss
@@ -1520,12 +1528,9 @@ class IiwaBackend:
     def _result(self, commanded: ProbePose, status: str, res: IKResult, lost: float) -> MoveResult:
         mujoco.mj_forward(self.model, self.data)  # site pose, contacts and sensors of the final qpos
         site = self.ctrl.site_pose()
-        achieved = site
-        if self.options.probe_contact == "face":  # the coupling point: the beam's entry into the skin
-            achieved = site.with_position(self._beam_entry(site.position, site.z_axis))
+        achieved = self._achieved(site)
+        tangential, normal, n = self._skin_offset(commanded, achieved)
         dp = achieved.position - commanded.position
-        n = self.fast.normal(float(commanded.position[0]), float(commanded.position[1]))
-        normal = float(dp @ n)
         force = self.ctrl.contact_force() if self.dynamics else self.options.press_force
         uncoupled = bool(force < self.tissue.min_force)
         n_here = self.fast.normal(float(achieved.position[0]), float(achieved.position[1]))
@@ -1540,7 +1545,7 @@ class IiwaBackend:
             "contact_force": float(force),
             "tracking_error_mm": float(np.linalg.norm(dp) * 1e3),
             "tracking_error_deg": float(np.rad2deg(orientation_error(achieved, commanded))),
-            "tangential_error_mm": float(np.linalg.norm(dp - normal * n) * 1e3),
+            "tangential_error_mm": float(np.linalg.norm(tangential) * 1e3),
             "normal_offset_mm": normal * 1e3,
             "skin_slope_deg": float(np.rad2deg(np.arccos(np.clip(n[2], -1.0, 1.0)))),
             "ik_converged": bool(res.converged),
